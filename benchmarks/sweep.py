@@ -5,7 +5,8 @@
     make bench-sweep
 
 Prints one JSON object: per run (workers 1, then 2) the total wall time and, per point, the wall time
-between its start and finish events, the solver's own time, iterations and warm start; then the
+between its start and finish events, the solver's own time, iterations, warm start and final lap time
+(after the boundary polish); the polish re-solves with their times and verdicts; then the
 targets of issue 6 (every warm-started point under 15 s, the whole sweep under 3 minutes on 2 cores)
 and whether each run met them.  Every run solves from scratch into its own temporary file (nothing is
 reused), with the real LapProblem; the compiled NLP functions are cached on disk, so run it twice
@@ -53,6 +54,17 @@ class Timer(Reporter):
     def __init__(self):
         self.started: dict[str, float] = {}
         self.points: list[dict] = []
+        self.polish: list[dict] = []
+
+    def polish_started(self, case_id, warm_start_from) -> None:
+        self.started[case_id] = time.perf_counter()
+        self.polish.append({"case_id": case_id, "from": warm_start_from})
+
+    def case_polished(self, case_id, lap_time_s, previous_lap_time_s, improved) -> None:
+        entry = next(p for p in reversed(self.polish) if p["case_id"] == case_id)
+        entry.update(wall_s=round(time.perf_counter() - self.started[case_id], 3),
+                     lap_time_s=None if lap_time_s is None else round(lap_time_s, 4),
+                     stored_lap_time_s=round(previous_lap_time_s, 4), replaced=improved)
 
     def case_started(self, case_id, warm_start_from) -> None:
         self.started[case_id] = time.perf_counter()
@@ -75,6 +87,9 @@ def run_once(study_path: Path, caps, intervals, workers: int, folder: Path) -> d
     t0 = time.perf_counter()
     result = run_sweep(sweep, out, force=True, workers=workers, reporter=timer)
     total = time.perf_counter() - t0
+    final = {cid: s.lap_time_s for cid, s in result.summaries.items() if s.ok}
+    for p in timer.points:
+        p["final_lap_time_s"] = final.get(p["case_id"])
     warm = [p["solve_s"] for p in timer.points if p["warm_start_from"]]
     cold = [p["solve_s"] for p in timer.points if not p["warm_start_from"]]
     mesh = sweep.study.mesh
@@ -83,6 +98,7 @@ def run_once(study_path: Path, caps, intervals, workers: int, folder: Path) -> d
         "points": timer.points, "cold_solve_s": cold,
         "warm_solve_mean_s": round(statistics.fmean(warm), 3) if warm else None,
         "warm_solve_max_s": max(warm) if warm else None,
+        "polish": timer.polish, "polished": result.run.polished,
         "failed": [s.case_id for s in result.failed],
         "fit": result.fit.curve.format() if result.fit is not None else None,
         "fit_error": result.fit_error,

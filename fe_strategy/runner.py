@@ -11,8 +11,15 @@
   power limit first, then the smallest normalised distance in caps, SOC, temperatures and scales.  The
   order of solving is chosen so that every case has a near neighbour solved before it (Prim's order on
   that distance); the first case of a chain is solved cold unless the file has a solution to start from.
-* ``workers > 1``: the cases are split into that many chains (contiguous stretches of that order), each
-  solved by its own process with its own LapProblem (``fe_strategy.parallel``); only this process writes.
+* Chains: that order is cut into chains of at most ``CHAIN_CASES`` consecutive cases; each chain starts
+  cold (or from the file) and is solved by one process with its own LapProblem (``fe_strategy.parallel``);
+  ``workers`` only says how many chains run at once.  The chains, and so every warm start, depend on the
+  cases and nothing else, so serial, ``--workers N`` and Dask runs give the same results.
+* Boundary polish: the lap OCP has local optima, and a chain's cold start can land on another one than
+  the warm chain beside it.  After the chains, each chain's first case is re-solved warm from its nearest
+  case in the chain before it, and that case from the chain's first case; a re-solve that is faster by
+  more than ``POLISH_REL_TOL`` replaces the stored case and the polish walks on down that chain while it
+  keeps improving.  A case keeps the fastest of its solves.  Only this process writes.
 
 Tests inject a fake problem through ``problem_factory`` (or by setting ``PROBLEM_FACTORY``): any callable
 ``factory(track, car, mesh, phases)`` returning an object with ``solve(conditions, warm_start)``.
@@ -20,11 +27,11 @@ Tests inject a fake problem through ``problem_factory`` (or by setting ``PROBLEM
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import signal
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -36,9 +43,9 @@ from fe_strategy.errors import UserError
 from fe_strategy.parallel import Backend, SerialBackend, WorkerLost, make_backend
 from fe_strategy.spec import ResolvedStudy, load_study, resolve_study
 
-__all__ = ["CaseOutcome", "CaseTask", "ChainJob", "PROBLEM_FACTORY", "Reporter", "Seed", "StudyRun",
-           "case_distance", "default_output", "nearest_case", "plan_chains", "run_chain", "run_study",
-           "solve_order"]
+__all__ = ["CHAIN_CASES", "CaseOutcome", "CaseTask", "ChainJob", "POLISH_REL_TOL", "PROBLEM_FACTORY", "PolishJob",
+           "Reporter", "Seed", "StudyRun", "case_distance", "default_output", "nearest_case", "plan_chains",
+           "plan_polish", "run_chain", "run_polish", "run_study", "solve_order"]
 
 #: The LapProblem factory used when run_study is not given one; None: fe_strategy.ocp.problem.LapProblem.
 #: Tests set this (monkeypatch) to a fake with the same constructor and ``solve``.
@@ -54,6 +61,14 @@ DISTANCE_SCALES = {"energy_cap_kwh": 0.5, "delta_t_cap_k": 1.0, "soc0": 0.5, "t_
                    "resistance_scale": 0.5, "cooling_scale": 1.0, "lap_time_max_s": 5.0}
 # A cap present in one case and absent (no cap) in the other.
 NONE_VS_VALUE = 1.0
+# Cases per chain.  A long warm chain drifts into the local optimum it started in (measured at Marrakesh:
+# a chain from 2.1 kWh down to 1.2 kWh ended 0.8 % slower at 1.2 kWh than a chain started cold at 1.6 kWh),
+# and a fixed length keeps the chains, hence the results, independent of the number of workers.  Five
+# makes a 10-point sweep two chains: both cores busy, one extra cold start.
+CHAIN_CASES = 5
+# A boundary re-solve replaces a stored case when its lap is faster by more than this fraction (about
+# 7 ms on a 74 s lap: above the solver's tolerance, below the 0.05 % that local optima differ by).
+POLISH_REL_TOL = 1e-4
 
 
 def default_problem_factory():
@@ -228,11 +243,14 @@ def solve_order(tasks: list[CaseTask], seeds: list[Seed] = ()) -> list[tuple[Cas
     return out
 
 
-def plan_chains(tasks: list[CaseTask], seeds: list[Seed], n: int) -> list[list[CaseTask]]:
-    """Split the tasks into ``n`` chains: contiguous, near-equal stretches of the solve order (neighbours
-    in it are near each other, so each chain stays warm-startable)."""
+def plan_chains(tasks: list[CaseTask], seeds: list[Seed], chain_cases: int = CHAIN_CASES) -> list[list[CaseTask]]:
+    """Split the tasks into chains of at most ``chain_cases``: contiguous, near-equal stretches of the
+    solve order (neighbours in it are near each other, so each chain stays warm-startable).  The split
+    depends on the tasks and seeds only, never on how many workers run the chains."""
+    if chain_cases < 1:
+        raise ValueError("chain_cases must be >= 1")
     order = [t for t, _ in solve_order(tasks, seeds)]
-    n = max(1, min(n, len(order)))
+    n = max(1, math.ceil(len(order) / chain_cases))
     size, extra = divmod(len(order), n)
     chains, start = [], 0
     for k in range(n):
@@ -294,11 +312,27 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
-def _strip(solution):
-    """The solution without its NLP vectors (what is sent back and stored)."""
-    if dataclasses.is_dataclass(solution) and hasattr(solution, "primal"):
-        return dataclasses.replace(solution, primal=None, duals=None)
-    return solution
+# The LapProblems built in this process, by (factory, problem hash): the chains and polish jobs that one
+# process runs (all of them, serially) share one build.  A few are kept (a long-lived Dask worker).
+_PROBLEMS: OrderedDict = OrderedDict()
+PROBLEMS_KEPT = 4
+
+
+def _problem(factory, problem_hash: str, spec: ProblemSpec):
+    """The problem of ``problem_hash``, built on first use in this process (or the exception its build
+    raised: every case of that problem then fails with the same message)."""
+    key = (factory, problem_hash)
+    if key in _PROBLEMS:
+        _PROBLEMS.move_to_end(key)
+        return _PROBLEMS[key]
+    try:
+        problem = factory(spec.track, spec.car, spec.mesh, list(spec.phases))
+    except Exception as exc:
+        problem = exc
+    _PROBLEMS[key] = problem
+    while len(_PROBLEMS) > PROBLEMS_KEPT:
+        _PROBLEMS.popitem(last=False)
+    return problem
 
 
 def run_chain(job: ChainJob) -> Iterator[tuple]:
@@ -308,7 +342,6 @@ def run_chain(job: ChainJob) -> Iterator[tuple]:
     raises is a failed case; KeyboardInterrupt stops the chain.
     """
     factory = job.factory or PROBLEM_FACTORY or default_problem_factory()
-    problems: dict[str, Any] = {}
     solved: list[tuple[str, str, dict]] = [(s.case_id, s.problem_hash, s.fields) for s in job.seeds]
     solutions: dict[str, Any] = {s.case_id: s.solution for s in job.seeds}
     pending = sorted(job.tasks, key=lambda t: t.index)
@@ -318,21 +351,15 @@ def run_chain(job: ChainJob) -> Iterator[tuple]:
         yield ("started", task.case_id, parent)
         t0 = time.perf_counter()
         try:
-            problem = problems.get(task.problem_hash)
-            if problem is None:
-                spec = job.problems[task.problem_hash]
-                try:
-                    problem = factory(spec.track, spec.car, spec.mesh, list(spec.phases))
-                except Exception as exc:
-                    problem = exc  # every case of this problem fails with the same message
-                problems[task.problem_hash] = problem
+            problem = _problem(factory, task.problem_hash, job.problems[task.problem_hash])
             if isinstance(problem, Exception):
                 raise RuntimeError(f"the problem could not be built ({_one_line(problem)})")
             solution = problem.solve(task.conditions, warm_start=solutions.get(parent) if parent else None)
             if _CTRL_C.hit or _user_stopped(solution):
                 raise KeyboardInterrupt  # Ctrl-C inside IPOPT: stop here, do not store this case
             stats = solution.stats
-            outcome = CaseOutcome(task.case_id, stats.status, stats.message, _strip(solution),
+            # The NLP vectors travel with the outcome (about 0.2 MB): the boundary polish warm-starts from them.
+            outcome = CaseOutcome(task.case_id, stats.status, stats.message, solution,
                                   parent if _warm_start_used(stats) else None, time.perf_counter() - t0)
             if stats.ok:
                 reached = realised_fields(task.fields, solution.energy_kwh, solution.delta_t_k)
@@ -342,6 +369,84 @@ def run_chain(job: ChainJob) -> Iterator[tuple]:
             outcome = CaseOutcome(task.case_id, "failed", f"the solve raised {_one_line(exc)}", None, parent,
                                   time.perf_counter() - t0)
         yield ("finished", outcome)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Boundary polish
+
+
+@dataclass
+class PolishJob:
+    """Re-solve ``tasks`` in turn: the first warm from ``start`` (case ``start_id``), each next one from
+    the last improvement, for as long as each beats its incumbent lap time (``incumbents_s``) by more
+    than POLISH_REL_TOL."""
+
+    tasks: list[CaseTask]
+    incumbents_s: list[float]
+    start_id: str
+    start: Any                      # LapSolution with its NLP vectors
+    problems: dict[str, ProblemSpec]
+    factory: Callable[..., Any] | None = None
+
+
+def _ok_outcome(outcome: CaseOutcome | None) -> bool:
+    return (outcome is not None and outcome.solution is not None and outcome.status in ("optimal", "acceptable")
+            and math.isfinite(getattr(outcome.solution, "lap_time_s", math.nan)))
+
+
+def plan_polish(chains: list[list[str]], outcomes: dict[str, CaseOutcome], tasks: dict[str, CaseTask],
+                problems: dict[str, ProblemSpec], factory=None) -> list[PolishJob]:
+    """Two polish jobs per chain boundary whose later chain started cold: that chain re-solved from its
+    head on, starting from the head's nearest case in the chain before; and the chain before, walked back
+    from that case, starting from the head.  ``chains``: the case ids of each chain in the order they
+    were solved."""
+    jobs: list[PolishJob] = []
+    for before, after in zip(chains, chains[1:], strict=False):
+        ok_after = [cid for cid in after if _ok_outcome(outcomes.get(cid))]
+        if not ok_after or ok_after[0] != after[0] or outcomes[after[0]].warm_start_from is not None:
+            continue  # the head failed or was warm-started from the file: no cold start to check
+        head = tasks[after[0]]
+        cands = [(cid, realised_fields(tasks[cid].fields, outcomes[cid].solution.energy_kwh,
+                                       outcomes[cid].solution.delta_t_k))
+                 for cid in before if _ok_outcome(outcomes.get(cid)) and tasks[cid].problem_hash == head.problem_hash]
+        near = nearest_case(head.fields, cands)
+        if near is None or case_distance(head.fields, dict(cands)[near]) >= POWER_MISMATCH:
+            continue  # nothing of the same problem and power limit to start from
+        walk_down = [tasks[cid] for cid in ok_after]
+        back = [cid for cid in before if _ok_outcome(outcomes.get(cid))]
+        walk_up = [tasks[cid] for cid in reversed(back[:back.index(near) + 1])]
+        for walk, start_id in ((walk_down, near), (walk_up, head.case_id)):
+            jobs.append(PolishJob(walk, [outcomes[t.case_id].solution.lap_time_s for t in walk], start_id,
+                                  outcomes[start_id].solution, {head.problem_hash: problems[head.problem_hash]},
+                                  factory))
+    return jobs
+
+
+def run_polish(job: PolishJob) -> Iterator[tuple]:
+    """Yields ``("polish_started", case_id, start_id)`` and ``("polished", CaseOutcome, improved)``."""
+    factory = job.factory or PROBLEM_FACTORY or default_problem_factory()
+    problem_hash, spec = next(iter(job.problems.items()))
+    problem = _problem(factory, problem_hash, spec)
+    if isinstance(problem, Exception):
+        return
+    start, start_id = job.start, job.start_id
+    for task, incumbent in zip(job.tasks, job.incumbents_s, strict=True):
+        yield ("polish_started", task.case_id, start_id)
+        t0 = time.perf_counter()
+        try:
+            solution = problem.solve(task.conditions, warm_start=start, cold_fallback=False)
+        except Exception:
+            return  # a polish re-solve that raises changes nothing: the stored case stands
+        if _CTRL_C.hit or _user_stopped(solution):
+            raise KeyboardInterrupt
+        stats = solution.stats
+        improved = bool(stats.ok and _warm_start_used(stats)
+                        and solution.lap_time_s < incumbent * (1.0 - POLISH_REL_TOL))
+        yield ("polished", CaseOutcome(task.case_id, stats.status, stats.message, solution, start_id,
+                                       time.perf_counter() - t0), improved)
+        if not improved:
+            return
+        start, start_id = solution, task.case_id
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -360,6 +465,14 @@ class Reporter:
     def case_finished(self, summary: results.CaseSummary) -> None:
         pass
 
+    def polish_started(self, case_id: str, warm_start_from: str) -> None:
+        pass
+
+    def case_polished(self, case_id: str, lap_time_s: float | None, previous_lap_time_s: float,
+                      improved: bool) -> None:
+        """A boundary re-solve finished: its lap time (None: it did not converge), the stored one, and
+        whether it replaced the stored case."""
+
     def end(self) -> None:
         pass
 
@@ -372,6 +485,7 @@ class StudyRun:
     solved: list[str]                          # solved in this run, in the order they finished
     reused: list[str]                          # already in the file with the same spec hash, optimal
     other_cases: list[str]                     # in the file but not in this study
+    polished: list[str] = field(default_factory=list)   # replaced by a faster boundary re-solve
 
     @property
     def failed(self) -> list[results.CaseSummary]:
@@ -387,8 +501,13 @@ def default_output(study: ResolvedStudy, mesh_intervals: int | None = None) -> P
 
 def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, *, force: bool = False,
               workers: int = 1, mesh_intervals: int | None = None, problem_factory: Callable[..., Any] | None = None,
-              reporter: Reporter | None = None, backend: Backend | None = None) -> StudyRun:
-    """Solve every case of a study that is not already in ``out``; returns what is stored afterwards."""
+              reporter: Reporter | None = None, backend: Backend | None = None, chain_cases: int | None = None,
+              polish: bool = True) -> StudyRun:
+    """Solve every case of a study that is not already in ``out``; returns what is stored afterwards.
+
+    ``workers``: chains solved at once (the chains themselves never depend on it); ``chain_cases``:
+    cases per chain (default CHAIN_CASES); ``polish``: re-solve at the chain boundaries (see the module
+    docstring)."""
     if not isinstance(study, ResolvedStudy):
         path = Path(study)
         study = resolve_study(load_study(path), path, mesh_intervals)
@@ -431,30 +550,48 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
                                           s.delta_t_k)
                 seeds.append(Seed(s.case_id, s.problem_hash, fields_, results.load_solution(out, s.case_id)))
 
+    _PROBLEMS.clear()  # a new run builds afresh (the factory or the model may have changed)
     reporter.begin(study, [t.case_id for t in todo], reused, out)
     solved: list[str] = []
+    polished: list[str] = []
     try:
         if todo:
-            chains = plan_chains(todo, seeds, workers)
+            chains = plan_chains(todo, seeds, CHAIN_CASES if chain_cases is None else chain_cases)
             jobs = [ChainJob(chain, {t.problem_hash: problems[t.problem_hash] for t in chain}, seeds, factory)
                     for chain in chains]
-            backend = backend or (SerialBackend() if len(jobs) == 1 else make_backend(workers))
+            if backend is None:
+                backend = SerialBackend() if len(jobs) == 1 or workers == 1 else make_backend(min(workers, len(jobs)))
             with _watch_ctrl_c():
-                solved = _collect(backend, jobs, out, study, specs, hashes, tasks, reporter)
+                outcomes, order = _collect(backend, jobs, out, study, specs, hashes, tasks, reporter)
+                solved = [cid for ids in order for cid in ids]
+                if polish:
+                    polish_jobs = plan_polish(order, outcomes, tasks, problems, factory)
+                    if polish_jobs:
+                        polished = _collect_polish(backend, polish_jobs, outcomes, out, study, specs, hashes, tasks,
+                                                   reporter)
     finally:
         reporter.end()
     summaries = results.read_summaries(out, [c.case_id for c in study.cases])
-    return StudyRun(out, study, summaries, solved, reused, other)
+    return StudyRun(out, study, summaries, solved, reused, other, polished)
+
+
+def _finish(events):
+    close = getattr(events, "close", None)
+    if close is not None:
+        close()  # a process backend stops its workers
 
 
 def _collect(backend: Backend, jobs: list[ChainJob], out: Path, study: ResolvedStudy, specs, hashes, tasks,
-             reporter: Reporter) -> list[str]:
-    """Run the jobs on the backend and store every case as it finishes; returns the ids in that order."""
-    finished: list[str] = []
+             reporter: Reporter) -> tuple[dict[str, CaseOutcome], list[list[str]]]:
+    """Run the chains on the backend and store every case as it finishes; returns the outcomes and, per
+    chain, the ids in the order they finished."""
+    outcomes: dict[str, CaseOutcome] = {}
+    order: list[list[str]] = [[] for _ in jobs]
 
-    def store(outcome: CaseOutcome) -> None:
+    def store(job_index: int, outcome: CaseOutcome) -> None:
         _store(out, study, outcome, specs, hashes, tasks)
-        finished.append(outcome.case_id)
+        outcomes[outcome.case_id] = outcome
+        order[job_index].append(outcome.case_id)
         reporter.case_finished(results.read_summary(out, outcome.case_id))
 
     events = backend.run(jobs, run_chain)
@@ -462,17 +599,44 @@ def _collect(backend: Backend, jobs: list[ChainJob], out: Path, study: ResolvedS
         for job_index, event in events:
             if isinstance(event, WorkerLost):
                 for t in jobs[job_index].tasks:
-                    if t.case_id not in finished:
-                        store(CaseOutcome(t.case_id, "failed", event.message))
+                    if t.case_id not in outcomes:
+                        store(job_index, CaseOutcome(t.case_id, "failed", event.message))
             elif event[0] == "started":
                 reporter.case_started(event[1], event[2])
             elif event[0] == "finished":
-                store(event[1])
+                store(job_index, event[1])
     finally:
-        close = getattr(events, "close", None)
-        if close is not None:
-            close()  # a process backend stops its workers
-    return finished
+        _finish(events)
+    return outcomes, order
+
+
+def _collect_polish(backend: Backend, jobs: list[PolishJob], outcomes: dict[str, CaseOutcome], out: Path,
+                    study: ResolvedStudy, specs, hashes, tasks, reporter: Reporter) -> list[str]:
+    """Run the polish jobs; a re-solve faster than everything stored for its case replaces it (so the
+    result does not depend on the order the jobs finish in).  Returns the replaced ids."""
+    best_s = {cid: o.solution.lap_time_s for cid, o in outcomes.items() if _ok_outcome(o)}
+    replaced: list[str] = []
+    events = backend.run(jobs, run_polish)
+    try:
+        for _, event in events:
+            if isinstance(event, WorkerLost):
+                continue  # a lost polish job changes nothing
+            if event[0] == "polish_started":
+                reporter.polish_started(event[1], event[2])
+                continue
+            outcome, improved = event[1], event[2]
+            lap = outcome.solution.lap_time_s if _ok_outcome(outcome) else None
+            previous = best_s[outcome.case_id]
+            better = improved and lap is not None and lap < previous
+            if better:
+                _store(out, study, outcome, specs, hashes, tasks)
+                best_s[outcome.case_id] = lap
+                if outcome.case_id not in replaced:
+                    replaced.append(outcome.case_id)
+            reporter.case_polished(outcome.case_id, lap, previous, better)
+    finally:
+        _finish(events)
+    return replaced
 
 
 def _store(out: Path, study: ResolvedStudy, outcome: CaseOutcome, specs, hashes, tasks) -> None:

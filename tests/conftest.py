@@ -15,6 +15,7 @@ It is a module-level class so that spawned worker processes (``--workers 2``) ca
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -186,7 +187,11 @@ class FakeLapProblem:
     ``calls``: one (conditions, warm_start conditions or None) per solve; ``builds``: constructions;
     ``interrupt_at``: raise KeyboardInterrupt at that solve call (1-based, over all instances);
     ``fail_when``: function of the conditions returning None or (status, message[, IPOPT status]) to report
-    instead; ``raise_when``: function of the conditions, True to raise RuntimeError from solve.
+    instead; ``raise_when``: function of the conditions, True to raise RuntimeError from solve;
+    ``local_optima`` (or the environment variable FE_FAKE_LOCAL_OPTIMA, "1" or "CAP:SLOWDOWN" for a
+    larger cold slowdown below an energy cap): make the result depend on the start, as the real OCP's
+    does: a cold solve lands ``cold_slowdown`` slower and every warm-started solve ``step_slowdown``
+    slower than its start, so a lap's time records its chain.
     """
 
     calls: list = []
@@ -194,6 +199,9 @@ class FakeLapProblem:
     interrupt_at: int | None = None
     fail_when = None
     raise_when = None
+    local_optima: bool = False
+    cold_slowdown: float = 2e-3
+    step_slowdown: float = 1e-3
 
     def __init__(self, track, car, mesh=None, phases=None, options=None):
         from fe_strategy.ocp.mesh import Mesh
@@ -203,7 +211,7 @@ class FakeLapProblem:
         self.phases = list(phases or [])
         type(self).builds += 1
 
-    def solve(self, conditions, warm_start=None):
+    def solve(self, conditions, warm_start=None, cold_fallback=True):
         cls = type(self)
         cls.calls.append((conditions, None if warm_start is None else warm_start.conditions))
         if cls.interrupt_at is not None and len(cls.calls) >= cls.interrupt_at:
@@ -246,12 +254,25 @@ class FakeLapProblem:
 
     def _make(self, conditions, ch, w, status, ipopt, message, warm_start):
         n_nodes = len(ch["s"])
+        offset = 0.0
+        knob = os.environ.get("FE_FAKE_LOCAL_OPTIMA", "")  # the environment reaches spawned workers too
+        if type(self).local_optima or knob:
+            cold = type(self).cold_slowdown
+            if ":" in knob:  # "CAP:SLOWDOWN": cold solves below that energy cap land this much slower
+                below, slow = (float(x) for x in knob.split(":"))
+                if conditions.energy_cap_kwh is not None and conditions.energy_cap_kwh < below:
+                    cold = slow
+            # The offset rides in the primal vector, as a real start's solution would in its NLP vectors.
+            offset = (cold if warm_start is None or warm_start.primal is None
+                      else float(warm_start.primal[0]) + type(self).step_slowdown)
+            ch = {**ch, "t": np.asarray(ch["t"]) * (1.0 + offset)}
         stats = SolveStats(status=status, ipopt_status=ipopt, message=message,
                            iterations=35 if warm_start is not None else 300, solve_time_s=0.01,
                            time_in_functions_s=0.004, time_in_solver_s=0.006, n_variables=22 * n_nodes,
                            n_constraints=25 * n_nodes, stages=[{"stage": "fake", "iterations": 1}])
         return LapSolution(stats=stats, channels=ch, conditions=dataclasses.asdict(conditions),
-                           quadrature_weights_m=w, primal=np.zeros(3), duals=(np.zeros(3), np.zeros(3)))
+                           quadrature_weights_m=w, primal=np.array([offset, 0.0, 0.0]),
+                           duals=(np.zeros(3), np.zeros(3)))
 
 
 @pytest.fixture
@@ -264,6 +285,7 @@ def fake_problem(monkeypatch):
     monkeypatch.setattr(FakeLapProblem, "interrupt_at", None)
     monkeypatch.setattr(FakeLapProblem, "fail_when", None)
     monkeypatch.setattr(FakeLapProblem, "raise_when", None)
+    monkeypatch.setattr(FakeLapProblem, "local_optima", False)
     monkeypatch.setattr(runner, "PROBLEM_FACTORY", FakeLapProblem)
     return FakeLapProblem
 

@@ -15,6 +15,7 @@ import h5py
 import pytest
 from conftest import FakeLapProblem
 
+from fe_strategy import results
 from fe_strategy.batch import energy_grid_ids, find_studies, load_batch, run_batch
 from fe_strategy.errors import UserError
 
@@ -160,12 +161,15 @@ def test_resume_reuses_solved_cases(paper_copy, tmp_path, scaled):
     with pytest.raises(KeyboardInterrupt):
         run_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake)
     assert len(scaled.calls) == 20
+    # Stored so far: the cases finished before the 20th call (some calls are boundary re-solves).
+    stored = sum(1 for f in out.glob("*.h5") for s in results.read_summaries(f) if s.ok)
+    assert 0 < stored < 20
     scaled.interrupt_at = None
     first = run_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, report=False)
     assert first.exit_code == 0, (first.failed, first.fit_errors)
     solved = sum(len(s.solved) for s in first.studies)
     reused = sum(len(s.reused) for s in first.studies)
-    assert solved == n_cases - 19 and reused == 19   # the 20th was interrupted, not stored
+    assert solved == n_cases - stored and reused == stored   # the interrupted solve was not stored
     calls = len(scaled.calls)
     again = run_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, figures=False)
     assert len(scaled.calls) == calls                   # nothing solved again

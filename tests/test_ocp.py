@@ -205,3 +205,19 @@ def test_a_solve_that_stops_early_is_failed_not_a_result():
     assert sol.stats.status == "failed" and not sol.stats.ok
     assert sol.stats.ipopt_status == "Maximum_Iterations_Exceeded"
     assert "iteration limit" in sol.stats.message
+
+
+def test_without_cold_fallback_a_declined_warm_start_is_failed_at_once(problem, laps):
+    """A re-solve that only asks "does this start lead somewhere better" (the runner's boundary polish)
+    gets the warm start's own verdict: a start from another power limit is declined, nothing is solved."""
+    before = problem.builds
+    sol = problem.solve(LapConditions(power_limit_kw=250.0, energy_cap_kwh=0.9 * laps["_e_cold"]),
+                        warm_start=laps["cap90"], cold_fallback=False)
+    assert sol.stats.status == "failed" and "declined" in sol.stats.message
+    assert sol.stats.iterations == 0 and sol.channels == {} and problem.builds == before
+    # The same start where it applies converges as a warm start (no quasi-static stage).
+    warm = problem.solve(LapConditions(power_limit_kw=POWER_KW, energy_cap_kwh=0.88 * laps["_e_cold"]),
+                         warm_start=laps["cap90"], cold_fallback=False)
+    _ok(warm)
+    assert [s["stage"] for s in warm.stats.stages][0] == "full-warm"
+    assert "quasi_static" not in [s["stage"] for s in warm.stats.stages]

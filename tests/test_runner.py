@@ -209,7 +209,7 @@ def test_case_distance_and_nearest():
 
 def test_warm_starts_go_to_the_nearest_solved_case(fake_problem, write_study, tmp_path):
     body = SWEEP + '[[cases]]\nid = "quali_e0.6"\npower_mode = "qualifying"\nenergy_cap_kwh = 0.6\n'
-    run = run_study(write_study(body, name="nearest"), tmp_path / "n.h5")
+    run = run_study(write_study(body, name="nearest"), tmp_path / "n.h5", chain_cases=10)  # one chain
     stored = {s.case_id: s for s in run.summaries}
     order = run.solved
     assert order[0] == "race" and stored["race"].warm_start_from == ""
@@ -232,12 +232,19 @@ def test_plan_chains_split_the_solve_order():
              for i, c in enumerate([1.0, 1.8, 1.2, 1.6, 1.4])]
     order = [t.case_id for t, _ in solve_order(tasks)]
     assert order == ["e1.0", "e1.2", "e1.4", "e1.6", "e1.8"]  # nearest first: a walk up the caps
-    chains = plan_chains(tasks, [], 2)
+    chains = plan_chains(tasks, [], 3)
     assert [[t.case_id for t in c] for c in chains] == [["e1.0", "e1.2", "e1.4"], ["e1.6", "e1.8"]]
-    assert len(plan_chains(tasks, [], 10)) == 5
+    assert len(plan_chains(tasks, [], 1)) == 5
+    assert len(plan_chains(tasks, [])) == 1  # CHAIN_CASES = 5
 
 
-def test_workers_2_gives_the_serial_results(cli, fake_problem, write_study, tmp_path):
+def test_workers_2_gives_the_serial_results(cli, fake_problem, write_study, tmp_path, monkeypatch):
+    """With results that depend on the warm-start chain (as the real OCP's local optima do), serial and
+    two workers still agree exactly: the chains depend on the cases only."""
+    import fe_strategy.runner as runner
+
+    monkeypatch.setattr(runner, "CHAIN_CASES", 2)
+    monkeypatch.setenv("FE_FAKE_LOCAL_OPTIMA", "1")
     study = write_study(SWEEP, name="par")
     serial, parallel = tmp_path / "serial.h5", tmp_path / "parallel.h5"
     assert cli("solve", study, "--out", serial)[0] == 0
@@ -248,14 +255,17 @@ def test_workers_2_gives_the_serial_results(cli, fake_problem, write_study, tmp_
     assert set(a) == set(b) == {"race", "quali", "e0.5", "e0.6", "e0.7"}
     for cid in a:
         for key in ("status", "lap_time_s", "energy_kwh", "regen_kwh", "delta_t_k", "peak_heat_kw", "power_limit_kw",
-                    "energy_cap_kwh"):
+                    "energy_cap_kwh", "warm_start_from"):
             assert a[cid][key] == b[cid][key], (cid, key)
     with h5py.File(serial, "r") as fa, h5py.File(parallel, "r") as fb:
         for cid in a:
             assert fa[f"cases/{cid}"].attrs["spec_hash"] == fb[f"cases/{cid}"].attrs["spec_hash"]
-    # Two chains: two cold starts instead of one.
-    assert sum(r["warm_start_from"] is None for r in b.values()) == 2
-    assert sum(r["warm_start_from"] is None for r in a.values()) == 1
+    # Three chains of at most two cases: three cold starts, whichever the number of workers.
+    assert sum(r["warm_start_from"] is None for r in a.values()) == 3
+    # The path dependence is real: a warm-started lap is slower than the cold one it came from.
+    warm = [r for r in a.values() if r["warm_start_from"] is not None and a[r["warm_start_from"]]["energy_cap_kwh"]
+            == r["energy_cap_kwh"]]
+    assert all(r["lap_time_s"] > a[r["warm_start_from"]]["lap_time_s"] for r in warm)
 
 
 def test_process_backend_reports_a_dead_worker():
@@ -297,7 +307,8 @@ def test_a_dead_worker_marks_its_cases_failed(fake_problem, write_study, tmp_pat
                     continue
                 yield from ((index, e) for e in chain_fn(job))
 
-    run = run_study(write_study(SWEEP, name="dead"), tmp_path / "dead.h5", workers=2, backend=DyingBackend())
+    run = run_study(write_study(SWEEP, name="dead"), tmp_path / "dead.h5", workers=2, backend=DyingBackend(),
+                    chain_cases=3)
     failed = {s.case_id for s in run.failed}
     ok = {s.case_id for s in run.summaries if s.ok}
     assert failed and ok and failed | ok == {"race", "quali", "e0.5", "e0.6", "e0.7"}

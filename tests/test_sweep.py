@@ -16,6 +16,7 @@ import pytest
 
 from fe_strategy import results
 from fe_strategy.analysis.fit import FIT_GROUP, read_fit
+from fe_strategy.runner import run_study
 from fe_strategy.sweep import build_sweep, run_sweep, value_range
 
 BINDING_CAPS = [0.38, 0.4, 0.42, 0.44, 0.46, 0.48]
@@ -86,27 +87,53 @@ def test_fit_command_prints_refits_and_plot_draws_it(cli, fake_problem, write_st
     assert f"wrote {png}" in stdout and png.read_bytes()[:4] == b"\x89PNG"
 
 
-def test_serial_local_parallel_and_dask_agree(fake_problem, write_study, tmp_path):
+def test_serial_local_parallel_and_dask_agree(fake_problem, write_study, tmp_path, monkeypatch):
+    """Lap times that depend on the warm-start chain (as the real OCP's local optima do) still come out the
+    same serially, with two local workers and on a two-worker Dask cluster: the chains are fixed by the
+    sweep, not by the workers."""
     distributed = pytest.importorskip("distributed")
+    monkeypatch.setenv("FE_FAKE_LOCAL_OPTIMA", "1")
     study = write_study(BASE, name="par")
     caps = [*BINDING_CAPS, FREE_CAP]
     serial = run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "serial.h5")
-    assert len(fake_problem.calls) == len(caps)
+    assert len(fake_problem.calls) >= len(caps)
     local = run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "local.h5", workers=2)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
         dask = run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "dask.h5",
                          scheduler=cl.scheduler_address)
-    # Only the serial run solved in this process.
-    assert len(fake_problem.calls) == len(caps)
     ref = _laps(serial.path)
+    # Seven points, chains of at most five: two chains, two cold starts, in every run.
+    assert sum(not s.warm_start_from for s in serial.summaries.values()) == 2
+    assert len(set(ref.values())) == len(ref)  # the path dependence shows: no two laps alike
     for run in (local, dask):
-        laps = _laps(run.path)
-        assert laps.keys() == ref.keys()
-        assert all(abs(laps[k] / ref[k] - 1.0) < 5e-4 for k in ref)
-        # Two chains: two cold starts.
-        assert sum(not s.warm_start_from for s in run.summaries.values()) == 2
-        np.testing.assert_allclose(run.fit.curve.coefficients, serial.fit.curve.coefficients, rtol=1e-6)
-    assert sum(not s.warm_start_from for s in serial.summaries.values()) == 1
+        assert _laps(run.path) == ref
+        assert {k: s.warm_start_from for k, s in run.summaries.items()} == \
+            {k: s.warm_start_from for k, s in serial.summaries.items()}
+        assert run.run.polished == serial.run.polished
+        np.testing.assert_allclose(run.fit.curve.coefficients, serial.fit.curve.coefficients, rtol=1e-12)
+
+
+def test_boundary_polish_replaces_a_slower_cold_start(fake_problem, write_study, tmp_path, monkeypatch):
+    """A chain that started cold on a slower local optimum (the fake: cold solves below 0.43 kWh land 5 %
+    slow) is re-solved from the chain beside it, and the faster laps replace it all the way down."""
+    monkeypatch.setenv("FE_FAKE_LOCAL_OPTIMA", "0.43:0.05")
+    study = write_study(BASE, name="polish")
+    caps = [*BINDING_CAPS, FREE_CAP]
+    sweep = build_sweep(study, "energy", values=caps)
+    unpolished = run_study(sweep.study, tmp_path / "raw.h5", polish=False)
+    run = run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "polished.h5")
+    raw, laps = _laps(unpolished.path), _laps(run.path)
+    # Chains: 0.8, 0.48, 0.46, 0.44 then 0.42 (cold, slow), 0.4, 0.38.
+    assert run.run.polished == ["e0.42", "e0.4", "e0.38"]
+    for cid in ("e0.42", "e0.4", "e0.38"):
+        assert laps[cid] < raw[cid] * (1 - 0.04)
+        assert run.summaries[cid].warm_start_from  # stored with the start it came from
+    assert all(laps[c] == raw[c] for c in raw if c not in run.run.polished)
+    # The jump at the chain boundary is gone: 0.42 -> 0.44 kWh gains about what 0.44 -> 0.46 does.
+    ordered = [laps[f"e{c:g}"] for c in BINDING_CAPS]
+    assert all(a > b for a, b in zip(ordered, ordered[1:], strict=False))
+    assert raw["e0.42"] - raw["e0.44"] > 3 * (raw["e0.44"] - raw["e0.46"])
+    assert laps["e0.42"] - laps["e0.44"] < 2 * (laps["e0.44"] - laps["e0.46"])
 
 
 def test_interrupted_sweep_resumes_and_then_fits(cli, fake_problem, write_study, tmp_path):

@@ -78,7 +78,7 @@ def summary_table(summaries, title: str, sources: dict[str, str] | None = None) 
 
 class _RichReporter:
     """Progress of `solve`: a bar with the cases being solved, the last result and the elapsed time, and
-    one line per finished case (also in logs, where the bar is not drawn)."""
+    one line per finished case and per boundary re-solve (also in logs, where the bar is not drawn)."""
 
     def __init__(self, console: Console):
         self.console = console
@@ -120,6 +120,22 @@ class _RichReporter:
                                  last=escape(f"last: {summary.case_id} {summary.status}, {summary.iterations} it"))
         else:
             self.console.print(line)
+
+    def _print(self, line: str) -> None:
+        (self.progress.console if self.progress is not None else self.console).print(line)
+
+    def polish_started(self, case_id, warm_start_from) -> None:
+        self.running.append(f"{case_id} from {warm_start_from}")
+        if self.progress is not None:
+            self.progress.update(self.task, description=escape("re-solving " + ", ".join(self.running)))
+
+    def case_polished(self, case_id, lap_time_s, previous_lap_time_s, improved) -> None:
+        self.running = [r for r in self.running if not r.startswith(f"{case_id} from ")]
+        got = "did not converge" if lap_time_s is None else f"lap {lap_time_s:.3f} s"
+        verdict = "faster: replaced" if improved else "kept"
+        self._print(escape(f"boundary re-solve {case_id}: {got} (stored {previous_lap_time_s:.3f} s), {verdict}"))
+        if self.progress is not None:
+            self.progress.update(self.task, description=escape(self._describe()))
 
     def end(self) -> None:
         if self.progress is not None:

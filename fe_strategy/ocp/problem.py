@@ -91,10 +91,15 @@ class SolverOptions:
     acceptable_tol: float = 1e-4
     print_level: int = 0
     mu_init_cold: float = 0.1
-    # Primal-dual warm start: barrier parameter and bound pushes measured best of 1e-6/1e-9,
-    # 1e-4/1e-6, 1e-3/1e-5 and 1e-2/1e-3 on Marrakesh cap steps of 0.1-0.2 kWh (see README).
-    warm_mu_init: float = 1e-2
-    warm_bound_push: float = 1e-3
+    # Primal-dual warm start.  The cost is lap time / 100 s, so its gradient per variable is tiny next
+    # to a barrier term of mu / slack: at mu = 1e-2 a warm start was thrown far from the solution (the
+    # lap went to 120-160 s in the first 60 iterations of the 2.0 -> 1.9 kWh step, 239 iterations in
+    # all).  IPOPT's objective scaling by 100 with mu = 1e-4 and bound pushes of 1e-4 measured the most
+    # even of five settings over the Marrakesh sweep steps (README, "Warm starts"): iteration counts are
+    # erratic from step to step with every setting, this one halved the worst chain.
+    warm_mu_init: float = 1e-4
+    warm_bound_push: float = 1e-4
+    warm_objective_scaling: float = 100.0
     # A warm start that has not converged by then is abandoned for the cold homotopy (measured warm
     # solves took 28-336 iterations; one that wanders would otherwise burn max_iter).
     warm_max_iter: int = 600
@@ -257,6 +262,9 @@ class _Transcription:
         lx[si["dsoc"]], ux[si["dsoc"]] = -cond.soc0 + 1e-3, 1.0 + SOC_HEADROOM - cond.soc0 - 1e-3
         for name in ("dt_batt", "dsoc", "energy"):
             lx[si[name], 0] = ux[si[name], 0] = 0.0
+        # The caps bound the last node.  (Tried as constraint rows instead, so a warm start from a lap
+        # that used more is not clipped: no fewer iterations over a 10-cap sweep, and the cold 2.1 kWh
+        # lap landed in a slower local optimum.)
         if cond.energy_cap_kwh is not None:
             ux[si["energy"], N - 1] = cond.energy_cap_kwh * KWH_J
         if cond.delta_t_cap_k is not None:
@@ -402,6 +410,7 @@ class LapProblem:
                          "ipopt.warm_start_bound_push": o.warm_bound_push,
                          "ipopt.warm_start_slack_bound_push": o.warm_bound_push,
                          "ipopt.warm_start_mult_bound_push": o.warm_bound_push,
+                         "ipopt.obj_scaling_factor": o.warm_objective_scaling,
                          "ipopt.mu_strategy": "adaptive", "ipopt.max_iter": o.warm_max_iter}
             else:
                 extra = {"ipopt.mu_init": o.mu_init_cold, "ipopt.mu_strategy": "adaptive"}
@@ -416,9 +425,12 @@ class LapProblem:
         return sum(t.build_s for t in self._transcriptions.values())
 
     # ---- solving ----------------------------------------------------------------------------
-    def solve(self, conditions: LapConditions, warm_start: LapSolution | None = None) -> LapSolution:
+    def solve(self, conditions: LapConditions, warm_start: LapSolution | None = None, *,
+              cold_fallback: bool = True) -> LapSolution:
         """Solve the lap for ``conditions``; from ``warm_start`` (a solution of this or another mesh)
-        when given, else by the cold homotopy.  A failed warm start falls back to the cold chain."""
+        when given, else by the cold homotopy.  A failed or declined warm start falls back to the cold
+        chain, unless ``cold_fallback`` is False: then it is returned as it ended (a re-solve that only
+        asks whether this start leads somewhere better has no use for a cold solve)."""
         stages: list[dict] = []
         t_start = time.perf_counter()
         reason = self.provably_infeasible(conditions)
@@ -431,6 +443,18 @@ class LapProblem:
         result = None
         if warm_start is not None and warm_start.stats.ok and self._warm_startable(warm_start, conditions):
             result = self._warm(conditions, warm_start, stages)
+        if result is None and not cold_fallback:
+            message = ("the warm start was declined (another power limit)" if not stages else
+                       f"the warm start ended with {stages[-1]['ipopt_status']}"
+                       + (f" ({stages[-1]['rejected']})" if stages[-1].get("rejected") else ""))
+            stats = SolveStats(status="failed", ipopt_status=stages[-1]["ipopt_status"] if stages else "Not_Solved",
+                               message=message, iterations=sum(s["iterations"] for s in stages),
+                               solve_time_s=time.perf_counter() - t_start,
+                               time_in_functions_s=sum(s["functions_s"] for s in stages),
+                               time_in_solver_s=sum(s["solver_s"] for s in stages), n_variables=0,
+                               n_constraints=0, stages=stages)
+            return LapSolution(stats=stats, channels={}, conditions=asdict(conditions),
+                               quadrature_weights_m=self.grid.quadrature_weights_m)
         if result is None:
             result = self._cold(conditions, stages)
         tr, xopt, duals = result
