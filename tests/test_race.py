@@ -12,7 +12,8 @@ from fe_strategy.analysis.raceplan import plan_race
 from fe_strategy.analysis.surrogate import SurrogateDomainError
 from fe_strategy.errors import UserError
 
-COARSE = {"energy_step_kwh": 0.05, "temperature_step_k": 1.0}
+# The DP fixes the structure, the polish the energies: a coarse grid is enough (fast tests).
+COARSE = {"energy_step_kwh": 0.1, "temperature_step_k": 2.0}
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +30,10 @@ def test_uniform_plan_is_the_special_case(sur, free_plan):
     # No thermal limit (80 degC is never reached), no attack mode, no events: eq. 54b's uniform plan.
     uni = plan_race(uniform_curve(sur), 52.0, 45.0, extra_laps=1)
     assert free_plan.laps_completed == uni.laps
-    # The DP's energy grid (0.05 kWh) mixes neighbouring energies around E/N: convexity costs a little.
-    assert abs(free_plan.race_time_s - uni.race_time_s) < 0.3
-    assert sum(lp.energy_kwh for lp in free_plan.plan) <= 52.0 + 1e-9
-    assert all(abs(lp.energy_kwh - uni.energy_per_lap_kwh) <= 0.05 + 1e-9 for lp in free_plan.plan)
+    # The polish removes the DP's energy-grid error: the plan is the uniform one, E/N on every lap.
+    assert abs(free_plan.race_time_s - uni.race_time_s) < 0.05
+    assert sum(lp.energy_kwh for lp in free_plan.plan) <= 52.0 + 1e-6
+    assert all(abs(lp.energy_kwh - uni.energy_per_lap_kwh) <= 0.01 for lp in free_plan.plan)
 
 
 def test_tightening_the_limit_never_gives_more_laps(sur, free_plan):
@@ -46,12 +47,19 @@ def test_tightening_the_limit_never_gives_more_laps(sur, free_plan):
 
 
 def test_limit_below_the_peak_binds_and_moves_energy(sur, free_plan):
+    # The unconstrained plan heats the pack to its peak on the last laps; 1 K less must bind, and the plan must
+    # move energy from the hot late laps to the cool early ones (same laps, slower, every lap within the limit).
     limit = free_plan.peak_t_batt_c - 1.0
+    peak_lap = max(free_plan.plan, key=lambda lp: lp.t_batt_end_c).lap
+    assert peak_lap > free_plan.laps_completed * 2 // 3
     tight = plan_race_dp(race_spec(t_batt_limit_c=limit), sur, **COARSE)
-    assert tight.peak_t_batt_c <= limit + 0.3     # interpolation on the 1 K grid
-    assert tight.race_time_s >= free_plan.race_time_s - 1e-9 or tight.laps_completed < free_plan.laps_completed
-    moved = [a.lap for a, b in zip(free_plan.plan, tight.plan, strict=False) if abs(a.energy_kwh - b.energy_kwh) > 1e-9]
-    assert moved, "the plan must change to respect the limit"
+    assert all(lp.t_batt_end_c <= limit + 1e-9 for lp in tight.plan)
+    assert tight.laps_completed <= free_plan.laps_completed
+    assert tight.race_time_s > free_plan.race_time_s or tight.laps_completed < free_plan.laps_completed
+    third = free_plan.laps_completed // 3
+    early = [b.energy_kwh - a.energy_kwh for a, b in zip(free_plan.plan[:third], tight.plan[:third], strict=True)]
+    late = [b.energy_kwh - a.energy_kwh for a, b in zip(free_plan.plan[-third:], tight.plan[-third:], strict=True)]
+    assert sum(early) > 0.05 and sum(late) < -0.05, (early, late)
 
 
 def test_attack_never_worse_than_forbidden_unless_zone_loss_outweighs(sur):
@@ -102,3 +110,27 @@ def test_json_keys(sur, free_plan):
     lap = d["plan"][0]
     assert set(("lap", "mode", "energy_kwh", "lap_time_s", "soc_end", "t_batt_end_c")) <= set(lap)
     assert math.isfinite(d["race_time_s"])
+
+
+def test_pack_that_cannot_hold_the_energy_gives_a_plan_with_a_note():
+    # A pack of 47 kWh (SOC drop E / 47 per lap) cannot deliver the 52 kWh usable above a 5 % floor: the plan
+    # must still come out, stop at the floor, leave energy unused and say why.
+    small = synthetic_surrogate(pack_kwh=47.0)
+    spec = race_spec(soc_floor=0.05)
+    plan = plan_race_dp(spec, small, **COARSE)
+    assert any("delivers only" in n for n in plan.notes)
+    assert all(lp.soc_end >= 0.05 - 1e-9 for lp in plan.plan)
+    used = sum(lp.energy_kwh for lp in plan.plan)
+    assert used <= 47.0 * 0.95 + 1e-6 < 52.0
+    full = plan_race_dp(spec, synthetic_surrogate(pack_kwh=60.0), **COARSE)
+    assert not any("delivers only" in n for n in full.notes)
+    # Less energy: never more laps, and not faster on the same laps.
+    assert plan.laps_completed <= full.laps_completed
+    if plan.laps_completed == full.laps_completed:
+        assert plan.race_time_s >= full.race_time_s - 1e-9
+
+
+def test_temperature_limit_is_respected_on_every_lap(sur, free_plan):
+    limit = free_plan.peak_t_batt_c - 3.0
+    tight = plan_race_dp(race_spec(t_batt_limit_c=limit), sur, **COARSE)
+    assert all(lp.t_batt_end_c <= limit + 1e-9 for lp in tight.plan)

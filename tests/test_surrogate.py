@@ -98,3 +98,65 @@ def test_race_command_json_and_errors(race_file, tmp_path, fake_problem, capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "unknown key" in err
     code, text, err = run("race", race_file, "--surrogate", out, "--soc", "0.5")
     assert code == 2 and "--from-lap" in err
+
+
+def _synthetic_trace(energy_kwh: float, n: int = 240):
+    """A 75 s lap: drive phases up to ~200 kW and regen pulses up to ~300 kW; net 1.0-1.5 kWh for E 1.2-2.0."""
+    t = np.linspace(0.0, 75.0, n)
+    phase = np.sin(2 * np.pi * t / 15.0)
+    drive = np.clip(phase + 0.4, 0.0, 1.0) ** 0.5 * (185e3 + 30e3 * (energy_kwh - 1.2) / 0.8)
+    regen = -np.clip(-phase - 0.4, 0.0, None) * (330e3 - 60e3 * (energy_kwh - 1.2) / 0.8)
+    speed = 32.0 + 12.0 * np.cos(2 * np.pi * t / 15.0)
+    return t, drive + regen, speed
+
+
+def test_physics_fit_reproduces_a_battery_integration():
+    # The temperature rise and SOC drop of eq. 43-50 integrated along synthetic lap traces, fitted by
+    # PhysicsFit, must be reproduced to rms < 0.1 K / max < 0.3 K on the grid and at points off the grid.
+    from fe_strategy.analysis.surrogate import BatteryModel, PhysicsFit, _curve_table
+    from fe_strategy.cars import load_car
+
+    battery = BatteryModel(load_car("gen2"), 25.0)
+    energies = np.linspace(1.2, 2.0, 6)
+    soc = np.array([0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.85, 1.0])
+    temp = np.array([25.0, 40.0, 55.0, 70.0])
+    S, T = np.meshgrid(soc, temp, indexing="ij")
+    dT, dS = zip(*(battery.integrate(*_synthetic_trace(e), S, T) for e in energies), strict=True)
+    dT, dS = np.array(dT), np.array(dS)
+    assert dT.max() - dT.min() > 8.0           # the rise is steep near empty: a real test of the structure
+    curves = _curve_table(battery)
+    fit_s = PhysicsFit.fit("m.delta_soc", "delta_soc", energies, soc, temp, dS, curves)
+    fit_t = PhysicsFit.fit("m.delta_t_k", "delta_t_k", energies, soc, temp, dT, curves, fit_s)
+    assert fit_t.rmse < 0.1 and fit_t.max_error < 0.3
+    assert fit_s.max_error < 1e-3
+    # A tensor polynomial of the same data cannot follow it (the reason for the physics structure).
+    x = np.column_stack([a.ravel() for a in np.meshgrid(energies, soc, temp, indexing="ij")])
+    poly = TensorPoly.fit("p", ("energy_kwh", "soc0", "t_batt0_c"), x, dT.ravel(), (3, 4, 3))
+    assert poly.max_error > 3 * fit_t.max_error
+    # Off the grid: SOC and temperature between grid points, on a solved energy.
+    s_off, t_off = np.array([0.15, 0.27, 0.6]), np.array([33.0, 48.0, 62.0])
+    for i in (0, 3, 5):
+        ref_t, ref_s = battery.integrate(*_synthetic_trace(energies[i]), s_off, t_off)
+        assert np.max(np.abs(fit_t(energies[i], s_off, t_off) - ref_t)) < 0.3
+        assert np.max(np.abs(fit_s(energies[i], s_off, t_off) - ref_s)) < 1e-3
+    # Round trip through the stored form, and the domain is enforced.
+    again = PhysicsFit.from_dict(json.loads(json.dumps(fit_t.to_dict())))
+    assert again(1.5, 0.4, 50.0) == pytest.approx(fit_t(1.5, 0.4, 50.0), rel=1e-12)
+    assert again.grid(np.array([1.5]), np.array([0.4]), np.array([50.0]))[0, 0, 0] == pytest.approx(
+        fit_t(1.5, 0.4, 50.0), rel=1e-12)
+    with pytest.raises(SurrogateDomainError):
+        fit_t(1.5, 0.02, 50.0)
+
+
+def test_old_surrogate_format_asks_for_a_refit(tmp_path):
+    import h5py
+
+    from fe_strategy.errors import UserError
+
+    path = tmp_path / "old.h5"
+    with h5py.File(path, "w") as f:
+        g = f.create_group("surrogate")
+        g.attrs["format_version"] = 1
+        g.attrs["models_json"] = "{}"
+    with pytest.raises(UserError, match="format version 1.*surrogate build"):
+        read_surrogate(path)

@@ -35,12 +35,13 @@ import numpy as np
 
 from fe_strategy.errors import UserError
 
-__all__ = ["BatteryModel", "Surrogate", "SurrogateDomainError", "TensorPoly", "build_surrogate",
+__all__ = ["BatteryModel", "PhysicsFit", "Surrogate", "SurrogateDomainError", "TensorPoly", "build_surrogate",
            "default_surrogate_path", "read_surrogate", "surrogate_fingerprint"]
 
 SURROGATE_GROUP = "surrogate"
 FORMAT = "fe-strategy lap surrogate"
-FORMAT_VERSION = 1
+#: 2: delta_t_k and delta_soc are physics-structured fits (PhysicsFit); 1: tensor polynomials.
+FORMAT_VERSION = 2
 #: Inputs within this of a domain edge count as on it (round-off of sums on the DP grid).
 DOMAIN_TOL = 1e-6
 #: Two uncapped solves whose energies differ by less than this are one point of the energy fit, kWh.
@@ -229,6 +230,189 @@ class TensorPoly:
                    np.asarray(d["coef"], dtype=float), float(d["rmse"]), float(d["max_error"]), int(d["n_points"]))
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Physics-structured fits of the battery outputs (temperature rise, SOC drop)
+
+#: Points of the SOC table of the car's curves stored with a physics fit (linear interpolation of the splines).
+CURVE_POINTS = 401
+#: Temperature scale of the cooling features, K (keeps the least-squares columns of similar size).
+COOL_SCALE_K = 50.0
+
+
+def _curve_table(battery: BatteryModel) -> dict:
+    """The car's pack curves (U_oc, R, dU/dT against SOC; eq. 43-46) on CURVE_POINTS points, for the features."""
+    idx = np.linspace(0, battery.soc_grid.size - 1, CURVE_POINTS).round().astype(int)
+    return {"soc": battery.soc_grid[idx].tolist(), "ocv_v": battery.ocv_v[idx].tolist(),
+            "r_ohm": battery.r_ohm[idx].tolist(), "dudt_vk": battery.dudt_vk[idx].tolist(),
+            "capacity_ah": battery.capacity_ah, "t_ambient_c": battery.t_ambient_k - 273.15}
+
+
+class _Curves:
+    def __init__(self, table: dict):
+        self.soc = np.asarray(table["soc"], float)
+        self.u = np.asarray(table["ocv_v"], float)
+        self.r = np.asarray(table["r_ohm"], float)
+        self.d = np.asarray(table["dudt_vk"], float)
+        self.q = float(table["capacity_ah"])
+        self.t_amb = float(table["t_ambient_c"])
+        mid = self.soc.size // 2
+        self.u_ref, self.r_ref = float(self.u[mid]), float(self.r[mid])
+
+    def at(self, soc):
+        """(U/U_ref, R/R_ref, dU/dT in V/K) at SOC (clamped to the table, as BatteryModel does)."""
+        return (np.interp(soc, self.soc, self.u) / self.u_ref, np.interp(soc, self.soc, self.r) / self.r_ref,
+                np.interp(soc, self.soc, self.d))
+
+
+def soc_features(curves: _Curves, energy_kwh, soc0) -> np.ndarray:
+    """Features of the SOC drop over a lap at net energy E from SOC0 (last axis): the coulomb count of eq. 43 with
+    the current of a fixed power trace expanded in R P / U^2, I = (P/U)(1 + RP/U^2 + 2(RP/U^2)^2 + ...), so
+    dSOC ~ a1 / U + a2 R / U^3 + a3 R^2 / U^5 + a4 R^3 / U^7, at the lap's mid SOC; plus 1 and SOC0."""
+    e, s = np.broadcast_arrays(np.asarray(energy_kwh, float), np.asarray(soc0, float))
+    u0 = curves.at(s)[0] * curves.u_ref
+    mid = s - 0.5 * e * 1000.0 / (u0 * curves.q)                 # E / (U Q): the SOC drop at the mean voltage
+    u, r, _ = curves.at(mid)
+    return np.stack([1 / u, r / u**3, r**2 / u**5, r**3 / u**7, np.ones_like(s), s], axis=-1)
+
+
+def heat_features(curves: _Curves, soc0, t_batt0_c, delta_soc) -> np.ndarray:
+    """Features of the temperature rise over a lap (last axis), eq. 44-50 along a fixed power trace at the lap's
+    mid SOC: irreversible heat I^2 R ~ R/U^2 (1 + 2RP/U^2 + ...) -> R/U^2, R^2/U^4, R^3/U^6; reversible heat
+    -I T dU/dT ~ T dU/dT / U; cooling h_comb A_b (T - T_amb) -> (T - T_amb); a correction (T - T_amb) R/U^2 (heat
+    and cooling within the lap), 1 and SOC0."""
+    s, t, ds = np.broadcast_arrays(np.asarray(soc0, float), np.asarray(t_batt0_c, float),
+                                   np.asarray(delta_soc, float))
+    u, r, d = curves.at(s - 0.5 * ds)
+    cool = (t - curves.t_amb) / COOL_SCALE_K
+    heat = r / u**2
+    return np.stack([heat, heat**2, heat**3, (t + 273.15) * d / u, cool, cool * heat, np.ones_like(s), s], axis=-1)
+
+
+def _lstsq(f: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least squares with the columns scaled to unit norm (the features differ by orders of magnitude)."""
+    norm = np.linalg.norm(f, axis=0)
+    norm[norm == 0] = 1.0
+    coef, *_ = np.linalg.lstsq(f / norm, y, rcond=None)
+    return coef / norm
+
+
+@dataclass
+class PhysicsFit:
+    """A battery output (``delta_t_k`` or ``delta_soc``) of one power mode as a function of (E, SOC0, T0).
+
+    At each solved energy point the output over the (SOC0, T0) grid is fitted by least squares on features built
+    from the car's own curves (``soc_features``, ``heat_features``: the heat and coulomb terms of eq. 43-50 along
+    that lap's power trace, with the trace integrals absorbed in the coefficients).  Between energy points the
+    coefficients are interpolated by a cubic spline in E (not-a-knot; a line for two points).  The temperature
+    rise evaluates the features at the lap's mid SOC, from the SOC-drop fit ``soc_fit``.  Evaluated inside the
+    box ``lo``-``hi`` only (``SurrogateDomainError``).
+    """
+
+    name: str
+    kind: str                                   # "delta_t_k" or "delta_soc"
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    energies: np.ndarray                        # (n,) energy points, kWh
+    coef: np.ndarray                            # (n, K)
+    curves: dict
+    soc_fit: PhysicsFit | None = None
+    rmse: float = math.nan
+    max_error: float = math.nan
+    loo_max_error: float = math.nan             # leave-one-energy-out maximum error (interior points)
+    n_points: int = 0
+    inputs: tuple[str, ...] = ("energy_kwh", "soc0", "t_batt0_c")
+
+    def __post_init__(self):
+        from scipy.interpolate import CubicSpline
+
+        self._curves = _Curves(self.curves)
+        self.energies = np.asarray(self.energies, float)
+        self.coef = np.atleast_2d(np.asarray(self.coef, float))
+        self._spline = CubicSpline(self.energies, self.coef, axis=0) if self.energies.size > 1 else None
+
+    # -- fitting
+    @classmethod
+    def fit(cls, name: str, kind: str, energy_kwh, soc0, t0, values, curves: dict,
+            soc_fit: PhysicsFit | None = None) -> PhysicsFit:
+        """Fit on the grid: ``energy_kwh`` (n,), ``soc0`` (a,), ``t0`` (b,), ``values`` (n, a, b)."""
+        e = np.asarray(energy_kwh, float)
+        soc0, t0 = np.asarray(soc0, float), np.asarray(t0, float)
+        values = np.asarray(values, float)
+        c = _Curves(curves)
+        S, T = np.meshgrid(soc0, t0, indexing="ij")
+        feats = [cls._features(kind, c, soc_fit, ei, S, T) for ei in e]
+        coef = np.array([_lstsq(f.reshape(-1, f.shape[-1]), v.ravel()) for f, v in zip(feats, values, strict=True)])
+        box = ((float(e.min()), float(soc0.min()), float(t0.min())), (float(e.max()), float(soc0.max()),
+                                                                     float(t0.max())))
+        fit = cls(name, kind, box[0], box[1], e, coef, curves, soc_fit)
+        res = np.concatenate([(f @ k - v).ravel() for f, k, v in zip(feats, coef, values, strict=True)])
+        fit.rmse, fit.max_error, fit.n_points = float(np.sqrt(np.mean(res**2))), float(np.max(np.abs(res))), res.size
+        # Between energy points: refit the spline without each interior point and compare there.
+        loo = []
+        for i in range(1, e.size - 1):
+            keep = np.arange(e.size) != i
+            part = cls(name, kind, box[0], box[1], e[keep], coef[keep], curves, soc_fit)
+            loo.append(float(np.max(np.abs(feats[i] @ part._coef_at(e[i]) - values[i]))))
+        fit.loo_max_error = max(loo) if loo else math.nan
+        return fit
+
+    @staticmethod
+    def _features(kind, c: _Curves, soc_fit, e, soc, t) -> np.ndarray:
+        if kind == "delta_soc":
+            return soc_features(c, np.broadcast_to(e, np.shape(soc)), soc)
+        ds = soc_fit._eval(np.broadcast_to(e, np.shape(soc)), soc, t)
+        return heat_features(c, soc, t, ds)
+
+    # -- evaluation
+    def _coef_at(self, e):
+        if self._spline is None:
+            return np.broadcast_to(self.coef[0], (*np.shape(e), self.coef.shape[1]))
+        return self._spline(np.clip(e, self.energies[0], self.energies[-1]))
+
+    def _eval(self, e, soc, t):
+        e, soc, t = np.broadcast_arrays(np.asarray(e, float), np.asarray(soc, float), np.asarray(t, float))
+        return np.einsum("...k,...k->...", self._features(self.kind, self._curves, self.soc_fit, e, soc, t),
+                         self._coef_at(e))
+
+    check = None   # set below (shares TensorPoly.check)
+
+    def __call__(self, *args):
+        e, soc, t = self.check(*args)
+        out = self._eval(e, soc, t)
+        return float(out) if out.ndim == 0 else out
+
+    def grid(self, *axes) -> np.ndarray:
+        """Values on the tensor grid of the 1-D axes (E, SOC0, T0), shape (len(E), len(SOC0), len(T0))."""
+        e, soc, t = (np.atleast_1d(a) for a in self.check(*[np.asarray(a, float) for a in axes], broadcast=False))
+        out = np.empty((e.size, soc.size, t.size))
+        for i, ei in enumerate(e):            # one energy at a time: features are (SOC0, T0, K)
+            out[i] = self._eval(ei, soc[:, None], t[None, :])
+        return out
+
+    def to_dict(self) -> dict:
+        return {"kind": "physics", "name": self.name, "output": self.kind, "inputs": list(self.inputs),
+                "lo": list(self.lo), "hi": list(self.hi), "energies": self.energies.tolist(),
+                "coef": self.coef.tolist(), "curves": self.curves,
+                "soc_fit": self.soc_fit.to_dict() if self.soc_fit is not None else None, "rmse": self.rmse,
+                "max_error": self.max_error, "loo_max_error": self.loo_max_error, "n_points": self.n_points,
+                "units": {"output": OUTPUT_UNITS.get(self.kind, ""),
+                          "inputs": [INPUT_UNITS.get(i, "") for i in self.inputs]}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PhysicsFit:
+        soc_fit = cls.from_dict(d["soc_fit"]) if d.get("soc_fit") else None
+        return cls(d["name"], d["output"], tuple(d["lo"]), tuple(d["hi"]), np.asarray(d["energies"], float),
+                   np.asarray(d["coef"], float), d["curves"], soc_fit, float(d["rmse"]), float(d["max_error"]),
+                   float(d.get("loo_max_error", math.nan)), int(d["n_points"]))
+
+
+PhysicsFit.check = TensorPoly.check
+
+
+def _model_from_dict(d: dict):
+    return PhysicsFit.from_dict(d) if d.get("kind") == "physics" else TensorPoly.from_dict(d)
+
+
 @dataclass
 class Surrogate:
     """Per power mode: ``lap_time_s(E)``, ``energy_kwh(E)`` (net RESS energy), ``delta_t_k(E, SOC0, T0)`` and
@@ -275,9 +459,23 @@ class Surrogate:
         """SOC drop over the lap (coulomb count), -."""
         return self.model(mode, "delta_soc")(energy_kwh, soc0, t_batt0_c)
 
+    def battery_step(self, mode: str, energy_kwh, soc0, t_batt0_c):
+        """(temperature rise K, SOC drop -) over the lap; with physics fits the SOC drop is computed once."""
+        m_t, m_s = self.model(mode, "delta_t_k"), self.model(mode, "delta_soc")
+        if isinstance(m_t, PhysicsFit) and isinstance(m_s, PhysicsFit) and m_t.soc_fit is not None:
+            e, s, t = m_t.check(energy_kwh, soc0, t_batt0_c)
+            m_s.check(e, s, t)
+            ds = m_t.soc_fit._eval(e, s, t)
+            d_t = np.einsum("...k,...k->...", heat_features(m_t._curves, s, t, ds), m_t._coef_at(e))
+            ds_out = m_s._eval(e, s, t) if m_s is not m_t.soc_fit else ds
+            return d_t, ds_out
+        return m_t(energy_kwh, soc0, t_batt0_c), m_s(energy_kwh, soc0, t_batt0_c)
+
     def errors(self) -> dict[str, dict[str, dict[str, float]]]:
-        """Fitting error per mode and output: rms and max residual, in the output's unit."""
+        """Fitting error per mode and output: rms and max residual at the stored points, in the output's unit;
+        for the physics fits also the largest error at an energy point left out of the E interpolation."""
         return {mode: {name: {"rmse": m.rmse, "max_error": m.max_error, "n_points": m.n_points,
+                              "loo_max_error": getattr(m, "loo_max_error", math.nan),
                               "unit": OUTPUT_UNITS.get(name.split(".")[-1], "")}
                        for name, m in outs.items()} for mode, outs in self.models.items()}
 
@@ -288,29 +486,44 @@ class Surrogate:
     @classmethod
     def from_json(cls, text: str, path: str | None = None) -> Surrogate:
         data = json.loads(text)
-        models = {mode: {k: TensorPoly.from_dict(d) for k, d in outs.items()} for mode, outs in data["models"].items()}
+        models = {mode: {k: _model_from_dict(d) for k, d in outs.items()} for mode, outs in data["models"].items()}
+        for outs in models.values():       # the rise's SOC-drop fit is the stored SOC-drop model: one object
+            m_t, m_s = outs.get("delta_t_k"), outs.get("delta_soc")
+            if isinstance(m_t, PhysicsFit) and isinstance(m_s, PhysicsFit) and m_t.soc_fit is not None \
+                    and np.array_equal(m_t.soc_fit.coef, m_s.coef):
+                m_t.soc_fit = m_s
         return cls(models, data.get("meta", {}), path)
 
 
-def fit_mode(name: str, energy_kwh, lap_time_s, net_kwh, soc0, t0, delta_t, delta_soc, degree_energy: int = 4):
+def fit_mode(name: str, energy_kwh, lap_time_s, net_kwh, soc0, t0, delta_t, delta_soc, degree_energy: int = 4,
+             battery: BatteryModel | None = None):
     """Fit the four models of one power mode from uncapped solves.
 
     ``energy_kwh``, ``lap_time_s``, ``net_kwh``: (n,) per solve; ``soc0`` (a,), ``t0`` (b,) the grid;
-    ``delta_t``, ``delta_soc``: (n, a, b) from ``BatteryModel.integrate``.
+    ``delta_t``, ``delta_soc``: (n, a, b) from ``BatteryModel.integrate``.  With ``battery`` (the build) the
+    battery outputs are ``PhysicsFit``s on that car's curves; without it (synthetic surrogates in the tests)
+    tensor polynomials of degree (3, STATE_DEGREE, STATE_DEGREE).
     """
     e = np.asarray(energy_kwh, dtype=float)
+    # At least one residual degree of freedom in the energy, so the fitting error means something.
+    deg_e = max(1, min(degree_energy, e.size - 2))
+    models = {
+        "lap_time_s": TensorPoly.fit(f"{name}.lap_time_s", ("energy_kwh",), e[:, None], lap_time_s, (deg_e,)),
+        "energy_kwh": TensorPoly.fit(f"{name}.energy_kwh", ("energy_kwh",), e[:, None], net_kwh, (1,)),
+    }
+    if battery is not None:
+        curves = _curve_table(battery)
+        ds = PhysicsFit.fit(f"{name}.delta_soc", "delta_soc", e, soc0, t0, delta_soc, curves)
+        models["delta_t_k"] = PhysicsFit.fit(f"{name}.delta_t_k", "delta_t_k", e, soc0, t0, delta_t, curves, ds)
+        models["delta_soc"] = ds
+        return models
     grid_e, grid_s, grid_t = np.meshgrid(e, np.asarray(soc0, float), np.asarray(t0, float), indexing="ij")
     x3 = np.column_stack([grid_e.ravel(), grid_s.ravel(), grid_t.ravel()])
     inputs3 = ("energy_kwh", "soc0", "t_batt0_c")
-    # At least one residual degree of freedom in the energy, so the fitting error means something.
-    deg_e = max(1, min(degree_energy, e.size - 2))
     deg3 = (min(deg_e, 3), STATE_DEGREE, STATE_DEGREE)
-    return {
-        "lap_time_s": TensorPoly.fit(f"{name}.lap_time_s", ("energy_kwh",), e[:, None], lap_time_s, (deg_e,)),
-        "energy_kwh": TensorPoly.fit(f"{name}.energy_kwh", ("energy_kwh",), e[:, None], net_kwh, (1,)),
-        "delta_t_k": TensorPoly.fit(f"{name}.delta_t_k", inputs3, x3, np.ravel(delta_t), deg3),
-        "delta_soc": TensorPoly.fit(f"{name}.delta_soc", inputs3, x3, np.ravel(delta_soc), deg3),
-    }
+    models["delta_t_k"] = TensorPoly.fit(f"{name}.delta_t_k", inputs3, x3, np.ravel(delta_t), deg3)
+    models["delta_soc"] = TensorPoly.fit(f"{name}.delta_soc", inputs3, x3, np.ravel(delta_soc), deg3)
+    return models
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -475,7 +688,7 @@ def build_surrogate(race_path: str | Path, out: str | Path | None = None, *, wor
         e = np.array([pts["energy"][i] for i in keep])
         models[mode] = fit_mode(mode, e, [pts["lap"][i] for i in keep], e, soc_grid, t_grid,
                                 np.array([pts["dT"][i] for i in keep]), np.array([pts["dSOC"][i] for i in keep]),
-                                sg.degree_energy)
+                                sg.degree_energy, battery)
         point_data[mode] = {"energy_kwh": e, "lap_time_s": np.array([pts["lap"][i] for i in keep]),
                             "delta_t_k": np.array([pts["dT"][i] for i in keep]),
                             "delta_soc": np.array([pts["dSOC"][i] for i in keep])}
@@ -540,6 +753,11 @@ def read_surrogate(path: str | Path) -> Surrogate:
             if SURROGATE_GROUP not in f:
                 raise UserError(f"{path}: holds no /surrogate (an interrupted build?); run `fe-strategy surrogate "
                                 "build RACE.toml` again to finish it")
+            version = int(f[SURROGATE_GROUP].attrs.get("format_version", 1))
+            if version != FORMAT_VERSION:
+                raise UserError(f"{path}: surrogate format version {version}, this fe-strategy reads version "
+                                f"{FORMAT_VERSION}; refit it with `fe-strategy surrogate build RACE.toml` (the stored "
+                                "lap solves are reused, nothing is solved again)")
             text = f[SURROGATE_GROUP].attrs["models_json"]
     except OSError as exc:
         raise UserError(f"{path}: not an HDF5 surrogate file ({' '.join(str(exc).split())})") from None

@@ -49,7 +49,7 @@ def surrogate_build(
     force: bool = typer.Option(False, "--force", help="Solve every lap again."),
 ) -> None:
     """Solve the lap grid of the race file's [surrogate] table (resumable), fit the surrogate, store it."""
-    from fe_strategy.analysis.surrogate import build_surrogate
+    from fe_strategy.analysis.surrogate import OUTPUT_UNITS, build_surrogate
     from fe_strategy.parallel import check_scheduler_address
 
     n = _whole_number(workers, "--workers", 1, 256) or 1
@@ -70,14 +70,19 @@ def surrogate_build(
     console.print(f"surrogate {escape(str(result.path))}: {result.solved} laps solved, {result.reused} reused, "
                   f"{result.capped_cases} delta-T-capped")
     table = Table(title="fitting error per output", title_justify="left")
-    for col in ("mode", "output", "inputs", "domain", "rms", "max", "points"):
+    for col in ("mode", "output", "unit", "fit", "inputs", "domain", "rms", "max", "max, E point left out", "points"):
         table.add_column(col)
     for mode, outs in sur.models.items():
         for name, m in outs.items():
             dom = ", ".join(f"{lo:.4g}-{hi:.4g}" for lo, hi in zip(m.lo, m.hi, strict=True))
-            table.add_row(mode, name, ", ".join(m.inputs), dom, _fmt(m.rmse, ".3g"), _fmt(m.max_error, ".3g"),
+            kind = "physics" if hasattr(m, "loo_max_error") else "polynomial"
+            table.add_row(mode, name, OUTPUT_UNITS.get(name.split(".")[-1], ""), kind, ", ".join(m.inputs), dom,
+                          _fmt(m.rmse, ".3g"), _fmt(m.max_error, ".3g"), _fmt(getattr(m, "loo_max_error", None), ".3g"),
                           str(m.n_points))
     console.print(table)
+    console.print("rms / max: at the stored grid points; 'E point left out': the largest error at an interior "
+                  "energy point when the fit is made without it (the interpolation error between energy points, "
+                  "at twice the spacing)")
     for cid, why in result.failed:
         print(f"lap {cid}: {why}", file=sys.stderr)
     if result.failed:
@@ -142,12 +147,20 @@ def race_cmd(
     limit = "none" if plan.t_batt_limit_c is None else f"{plan.t_batt_limit_c:g} degC"
     console.print(f"energy used {sum(lp.energy_kwh for lp in plan.plan):.3f} of {plan.usable_energy_kwh:g} kWh; "
                   f"peak battery temperature {plan.peak_t_batt_c:.2f} degC (limit {limit}); "
-                  f"DP in {plan.solve_time_s:.2f} s")
+                  f"SOC at the end {plan.plan[-1].soc_end:.3f} (floor {spec.race.soc_floor:g}); "
+                  f"planned in {plan.solve_time_s:.2f} s")
+    pol = plan.grid.get("polish") or {}
+    if pol.get("polished"):
+        console.print(f"DP (grid {plan.grid['energy_step_kwh']:g} kWh, {plan.grid['temperature_step_k']:g} K) "
+                      f"{pol['dp_race_time_s']:.3f} s; energies polished on the surrogate: {pol['race_time_s']:.3f} s "
+                      f"({-pol['gain_s']:+.3f} s)")
     if plan.refinement:
         r = plan.refinement
         console.print(f"refinement check (grids {r['energy_step_kwh']:g} kWh, {r['temperature_step_k']:g} K): "
                       f"{r['laps']} laps, race time change {_fmt(r['race_time_change_s'], '+.3f')} s "
-                      f"({'ok, < 0.1 s' if r['ok'] else 'NOT below 0.1 s'})")
+                      f"({'ok, < 0.1 s' if r['ok'] else 'NOT below 0.1 s'}; the DP before the polish "
+                      f"{_fmt(r['dp_race_time_change_s'], '+.3f')} s; attack laps "
+                      f"{'the same' if r['same_attack_laps'] else 'different'})")
     uni = compare_uniform(spec, sur, plan)
     if "error" in uni:
         console.print(f"uniform plan (race-plan): {escape(uni['error'])}")
@@ -155,11 +168,22 @@ def race_cmd(
         console.print(f"uniform plan of race-plan (eq. 54b, no thermal limit): {uni['laps']} laps at "
                       f"{uni['energy_per_lap_kwh']:.3f} kWh, {uni['race_time_s']:.3f} s; this plan "
                       f"{uni['delta_laps']:+d} laps, {uni['delta_race_time_s']:+.3f} s")
+        on = uni["uniform_on_the_pack"]
+        where = []
+        if on["below_floor_from_lap"] is not None:
+            where.append(f"below the SOC floor {spec.race.soc_floor:g} from lap {on['below_floor_from_lap']}")
+        if on["above_limit_from_lap"] is not None:
+            where.append(f"above {spec.race.t_batt_limit_c:g} degC from lap {on['above_limit_from_lap']}")
+        cut = "" if on["laps_evaluated"] >= uni["laps"] else f" (the surrogate's domain ends after lap " \
+            f"{on['laps_evaluated']})"
+        console.print(f"  the uniform plan on the modelled pack: SOC {on['soc_end']:.3f} and {on['peak_t_batt_c']:.1f} "
+                      f"degC after lap {on['laps_evaluated']}{cut}" + (f"; {', '.join(where)}" if where else ""))
         for d in uni["differences"][:40]:
-            console.print(f"  lap {d['lap']}: {escape(d['why'])}")
+            console.print(f"  lap {d['laps']}: {escape(d['why'])}")
     for note in plan.notes:
         console.print(f"note: {escape(note)}")
     from fe_strategy.plots.race import plot_race
 
-    path = plot_race(plan, figure or Path("results") / f"{spec.name}_plan.png")
+    path = plot_race(plan, figure or Path("results") / f"{spec.name}_plan.png",
+                     uniform_kwh=None if "error" in uni else uni["energy_per_lap_kwh"])
     console.print(f"figure: {escape(str(path))}")
