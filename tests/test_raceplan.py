@@ -317,3 +317,22 @@ def test_cli_end_to_end_exit_code():
     proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_a_stop_that_costs_a_lap_says_so(capsys):
+    """Our Marrakesh Gen2 curve at 52 kWh: without a stop the plan fills 37 laps; with a 4 kWh / 30 s stop
+    the faster laps cannot make up the 30 s and 36 laps end the race, shorter but a lap down.  The plan
+    must report the lost lap, not the shorter race as a gain."""
+    args = ["race-plan", "--coeffs", "17.79,-126.3,335.9,-398.2,252.2", "--domain", "1.2,2.1",
+            "--energy-kwh", "52", "--pitstop"]
+    code, out, _ = _run([*args, "--json"], capsys)
+    assert code == 0
+    data = json.loads(out)
+    assert data["laps"] < data["no_stop"]["laps"]
+    assert data["laps_vs_no_stop"] == data["laps"] - data["no_stop"]["laps"] < 0
+    assert data["delta_vs_no_stop_s"] < 0 and "do not stop" in data["note"]
+    code, out, _ = _run(args, capsys)
+    assert code == 0 and "-1 lap" in out and "do not stop" in out
+    # The paper's Gen3 case keeps its lap count: no lap row, no verdict note.
+    code, out, _ = _run([*GEN3_ARGS, "--pitstop", "--json"], capsys)
+    assert json.loads(out)["laps_vs_no_stop"] == 0

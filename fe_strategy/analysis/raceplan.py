@@ -73,6 +73,7 @@ class RacePlan:
     pit_time_s: float | None = None
     pit_energy_kwh: float | None = None
     delta_vs_no_stop_s: float | None = None
+    laps_vs_no_stop: int | None = None      # laps with the stop minus laps without it
     no_stop: RacePlan | None = None
     notes: tuple[str, ...] = field(default=())
 
@@ -100,6 +101,7 @@ class RacePlan:
             out["pit_time_s"] = self.pit_time_s
             out["pit_energy_kwh"] = self.pit_energy_kwh
             out["delta_vs_no_stop_s"] = self.delta_vs_no_stop_s
+            out["laps_vs_no_stop"] = self.laps_vs_no_stop
             out["no_stop"] = self.no_stop.to_dict() if self.no_stop is not None else None
         out["note"] = self.note
         return out
@@ -547,6 +549,13 @@ def plan_race_with_stop(
     ]
     if no_stop is None:
         notes.append("No plan without a stop fills the race on this energy.")
+    elif total_laps != no_stop.laps:
+        # Laps decide a race before time does: a shorter race with fewer laps is not a gain.
+        fewer = total_laps < no_stop.laps
+        notes.append(f"The stop {'costs' if fewer else 'gains'} {abs(total_laps - no_stop.laps)} lap"
+                     f"{'s' if abs(total_laps - no_stop.laps) > 1 else ''}: {total_laps} laps with it against "
+                     f"{no_stop.laps} without, so {'do not stop' if fewer else 'stop'} (the race-time difference "
+                     "compares races of different lengths).")
     plan = RacePlan(
         laps=total_laps,
         energy_per_lap_kwh=used / total_laps,
@@ -560,6 +569,7 @@ def plan_race_with_stop(
         pit_time_s=pit_time_s,
         pit_energy_kwh=pit_energy_kwh,
         delta_vs_no_stop_s=None if no_stop is None else best.race_time_s - no_stop.race_time_s,
+        laps_vs_no_stop=None if no_stop is None else total_laps - no_stop.laps,
         no_stop=no_stop,
         notes=tuple(notes),
     )

@@ -107,6 +107,9 @@ def _print_plan(plan: RacePlan, before: EnergyCurve, after: EnergyCurve | None) 
         lambda p: f"{p.energy_used_kwh:.3f} of {p.energy_kwh + (p.pit_energy_kwh or 0):g}",
     )
     if plan.has_stop and plan.delta_vs_no_stop_s is not None:
+        if plan.laps_vs_no_stop:
+            row("vs no stop", lambda p: f"{p.laps_vs_no_stop:+d} lap{'s' if abs(p.laps_vs_no_stop) > 1 else ''}"
+                if p.has_stop else "")
         row("vs no stop (s)", lambda p: f"{p.delta_vs_no_stop_s:+.3f}" if p.has_stop else "")
     console.print(table)
     for label, curve in (("curve", before), ("after the stop", after)):
