@@ -843,6 +843,10 @@ def _plan(s: _Setup) -> tuple[list[LapPlan], int]:
 #: Step of the forward differences of the polish (kWh) and its iteration limit.
 POLISH_STEP_KWH = 1e-5
 POLISH_MAXITER = 200
+#: SLSQP's stopping tolerance on the race time, s: far below the 0.1 s the refinement check allows, and
+#: 1e-9 (tried first) cost ~1300 chain evaluations, 6.3 s, on a re-plan from lap 20 (1e-6: 0.56 s, the same plan
+#: to 0.001 s; 1e-4 left visible jitter of 0.002 kWh between neighbouring laps).
+POLISH_FTOL_S = 1e-6
 #: SLSQP's constraints lie this far inside the limits (K, SOC x SOC_SCALE, kWh, s), so that its tolerance leaves
 #: the result within them.
 POLISH_INSIDE = 1e-3
@@ -933,7 +937,7 @@ def _polish(s: _Setup, laps: list[LapPlan], n_laps: int) -> tuple[list[LapPlan],
 
     res = minimize(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], method="SLSQP", bounds=bounds,
                    constraints=[{"type": "ineq", "fun": lambda x: evaluate(x)[2], "jac": lambda x: evaluate(x)[3]}],
-                   options={"maxiter": POLISH_MAXITER, "ftol": 1e-9})
+                   options={"maxiter": POLISH_MAXITER, "ftol": POLISH_FTOL_S})
     x = np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
     evaluate(x)
     info.update({"iterations": int(res.nit), "message": str(res.message)})
