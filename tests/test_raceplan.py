@@ -336,3 +336,15 @@ def test_a_stop_that_costs_a_lap_says_so(capsys):
     # The paper's Gen3 case keeps its lap count: no lap row, no verdict note.
     code, out, _ = _run([*GEN3_ARGS, "--pitstop", "--json"], capsys)
     assert json.loads(out)["laps_vs_no_stop"] == 0
+
+
+def test_the_paper_report_plans_the_stop_over_the_same_45_minute_race(gen3):
+    """The batch report's with-stop plan (eq. 55) is the same race as its no-stop plan: 45 minutes, a
+    4 kWh / 30 s stop.  (Passed positionally, the pit energy and time once became a 4-minute race plus 30
+    laps, which still gave the paper's numbers on its printed curve.)"""
+    from fe_strategy.analysis.report import _plans
+
+    no_stop, stop = _plans(gen3)
+    assert stop.duration_min == no_stop.duration_min == 45.0 and stop.extra_laps == no_stop.extra_laps == 0
+    assert (stop.pit_energy_kwh, stop.pit_time_s) == (4.0, 30.0)
+    assert stop.race_time_s > 45 * 60.0 and stop.no_stop.laps == no_stop.laps

@@ -503,6 +503,7 @@ class _StopProblem:
 def plan_race_with_stop(
     curve: EnergyCurve,
     energy_kwh: float,
+    *,
     duration_min: float = DEFAULT_DURATION_MIN,
     extra_laps: int = 0,
     pit_energy_kwh: float = DEFAULT_PIT_ENERGY_KWH,
@@ -670,10 +671,10 @@ def plan_from_options(
     plan = plan_race_with_stop(
         before,
         energy_kwh,
-        duration_min,
-        extra_laps,
-        DEFAULT_PIT_ENERGY_KWH if pit_energy_kwh is None else pit_energy_kwh,
-        DEFAULT_PIT_TIME_S if pit_time_s is None else pit_time_s,
-        after,
+        duration_min=duration_min,
+        extra_laps=extra_laps,
+        pit_energy_kwh=DEFAULT_PIT_ENERGY_KWH if pit_energy_kwh is None else pit_energy_kwh,
+        pit_time_s=DEFAULT_PIT_TIME_S if pit_time_s is None else pit_time_s,
+        curve_after=after,
     )
     return plan, before, after

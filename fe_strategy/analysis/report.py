@@ -343,8 +343,11 @@ def _plans(curve) -> tuple[Any, Any]:
     from fe_strategy.analysis.raceplan import plan_race, plan_race_with_stop
 
     try:
-        return plan_race(curve, RACE_ENERGY_KWH), plan_race_with_stop(curve, RACE_ENERGY_KWH, PIT_ENERGY_KWH,
-                                                                       PIT_TIME_S)
+        # Keywords: positionally the pit energy and time landed in duration_min and extra_laps (a 4-minute
+        # race plus 30 laps), which happened to reproduce the paper's numbers on its printed curve.
+        return plan_race(curve, RACE_ENERGY_KWH), plan_race_with_stop(curve, RACE_ENERGY_KWH,
+                                                                       pit_energy_kwh=PIT_ENERGY_KWH,
+                                                                       pit_time_s=PIT_TIME_S)
     except UserError as exc:
         raise NotAvailable("n/a", f"race plan not possible on this curve ({exc})") from None
 
