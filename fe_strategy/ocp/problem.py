@@ -131,6 +131,17 @@ def _ipopt_status(return_status: str) -> tuple[str, str]:
 USER_STOP = "User_Requested_Stop"
 
 
+def _stats(status: str, ipopt_status: str, message: str, stages: list[dict], t_start: float,
+           tr: _Transcription | None = None) -> SolveStats:
+    """Solve statistics summed over the stages run since ``t_start`` (sizes from ``tr``, 0 without an NLP)."""
+    return SolveStats(status=status, ipopt_status=ipopt_status, message=message,
+                      iterations=sum(st["iterations"] for st in stages), solve_time_s=time.perf_counter() - t_start,
+                      time_in_functions_s=sum(st["functions_s"] for st in stages),
+                      time_in_solver_s=sum(st["solver_s"] for st in stages),
+                      n_variables=tr.n_x if tr is not None else 0, n_constraints=tr.n_g if tr is not None else 0,
+                      stages=stages)
+
+
 def _final(info: dict) -> bool:
     """A stage result to return as it is: converged, or interrupted by the user (no fallback then)."""
     return info["ipopt_status"] == USER_STOP or _ipopt_status(info["ipopt_status"])[0] in ("optimal", "acceptable")
@@ -435,11 +446,7 @@ class LapProblem:
         t_start = time.perf_counter()
         reason = self.provably_infeasible(conditions)
         if reason is not None:
-            stats = SolveStats(status="infeasible", ipopt_status="Not_Solved", message=reason, iterations=0,
-                               solve_time_s=time.perf_counter() - t_start, time_in_functions_s=0.0,
-                               time_in_solver_s=0.0, n_variables=0, n_constraints=0, stages=[])
-            return LapSolution(stats=stats, channels={}, conditions=asdict(conditions),
-                               quadrature_weights_m=self.grid.quadrature_weights_m)
+            return self._no_result(conditions, "infeasible", "Not_Solved", reason, stages, t_start)
         result = None
         if warm_start is not None and warm_start.stats.ok and self._warm_startable(warm_start, conditions):
             result = self._warm(conditions, warm_start, stages)
@@ -447,14 +454,8 @@ class LapProblem:
             message = ("the warm start was declined (another power limit)" if not stages else
                        f"the warm start ended with {stages[-1]['ipopt_status']}"
                        + (f" ({stages[-1]['rejected']})" if stages[-1].get("rejected") else ""))
-            stats = SolveStats(status="failed", ipopt_status=stages[-1]["ipopt_status"] if stages else "Not_Solved",
-                               message=message, iterations=sum(s["iterations"] for s in stages),
-                               solve_time_s=time.perf_counter() - t_start,
-                               time_in_functions_s=sum(s["functions_s"] for s in stages),
-                               time_in_solver_s=sum(s["solver_s"] for s in stages), n_variables=0,
-                               n_constraints=0, stages=stages)
-            return LapSolution(stats=stats, channels={}, conditions=asdict(conditions),
-                               quadrature_weights_m=self.grid.quadrature_weights_m)
+            return self._no_result(conditions, "failed", stages[-1]["ipopt_status"] if stages else "Not_Solved",
+                                   message, stages, t_start)
         if result is None:
             result = self._cold(conditions, stages)
         tr, xopt, duals = result
@@ -469,14 +470,15 @@ class LapProblem:
         if status in ("optimal", "acceptable") and tr.variant == "full" and not self._overlap_free(tr, xopt):
             status, message = "failed", ("IPOPT converged to a local optimum with pedal overlap (drive and brake "
                                          "torque together), which eq. 32-33 forbid")
-        stats = SolveStats(
-            status=status, ipopt_status=final["ipopt_status"], message=message,
-            iterations=sum(s["iterations"] for s in stages),
-            solve_time_s=time.perf_counter() - t_start,
-            time_in_functions_s=sum(s["functions_s"] for s in stages),
-            time_in_solver_s=sum(s["solver_s"] for s in stages),
-            n_variables=tr.n_x, n_constraints=tr.n_g, stages=stages)
+        stats = _stats(status, final["ipopt_status"], message, stages, t_start, tr)
         return self._solution(tr, xopt, duals, conditions, stats)
+
+    def _no_result(self, conditions: LapConditions, status: str, ipopt_status: str, message: str,
+                   stages: list[dict], t_start: float) -> LapSolution:
+        """A solve that ends without a trajectory (presolve infeasible, or a declined or failed warm start
+        without the cold fallback): its statistics and no channels."""
+        return LapSolution(stats=_stats(status, ipopt_status, message, stages, t_start), channels={},
+                           conditions=asdict(conditions), quadrature_weights_m=self.grid.quadrature_weights_m)
 
     def provably_infeasible(self, cond: LapConditions) -> str | None:
         """Why ``cond`` cannot be met, when bounds that need no solve prove it; None otherwise.
