@@ -14,7 +14,7 @@ from fe_strategy.cars import load_car
 from fe_strategy.model.battery import thermal_mass_jk
 from fe_strategy.model.powertrain import motor_wheel_torque_limit_nm
 from fe_strategy.ocp.mesh import Mesh
-from fe_strategy.ocp.problem import LapConditions, LapProblem, Phase, SolverOptions
+from fe_strategy.ocp.problem import OVERLAP_PENALTY, LapConditions, LapProblem, Phase, SolverOptions
 from fe_strategy.ocp.verify import integrate_intervals
 from fe_strategy.track import load_track
 
@@ -221,3 +221,24 @@ def test_without_cold_fallback_a_declined_warm_start_is_failed_at_once(problem, 
     _ok(warm)
     assert [s["stage"] for s in warm.stats.stages][0] == "full-warm"
     assert "quasi_static" not in [s["stage"] for s in warm.stats.stages]
+
+
+def test_warm_solves_low_overlap_weight_finds_the_same_overlap_free_lap(problem, laps):
+    """Warm solves use a smaller pedal-overlap penalty weight than cold ones (less negative curvature
+    for IPOPT).  The penalty is exact: from a warm lap, re-solving at the full weight must not move it,
+    and the warm lap itself has no pedal overlap (drive and brake torques never together)."""
+    cond = LapConditions(power_limit_kw=POWER_KW, energy_cap_kwh=0.85 * laps["_e_cold"])
+    assert problem.options.warm_overlap_penalty < OVERLAP_PENALTY
+    warm = problem.solve(cond, warm_start=laps["cap80"], cold_fallback=False)
+    _ok(warm)
+    dl = problem.car.driveline
+    t_max = motor_wheel_torque_limit_nm(dl.gear_ratio_rear, dl.motor_rear_max_torque_nm)
+    assert warm.channels["pedal_overlap"].max() <= (1e-2 * t_max) ** 2
+    weight = problem.options.warm_overlap_penalty
+    problem.options.warm_overlap_penalty = OVERLAP_PENALTY
+    try:
+        full = problem.solve(cond, warm_start=warm, cold_fallback=False)
+    finally:
+        problem.options.warm_overlap_penalty = weight
+    _ok(full)
+    assert abs(full.lap_time_s - warm.lap_time_s) <= 1e-4 * warm.lap_time_s

@@ -100,6 +100,18 @@ class SolverOptions:
     warm_mu_init: float = 1e-4
     warm_bound_push: float = 1e-4
     warm_objective_scaling: float = 100.0
+    # IPOPT's filter accepts any trial point whose constraint violation stays under theta_max =
+    # theta_max_fact * max(1, theta(start)); at its default of 1e4 the slow warm steps (1.6 -> 1.5 and
+    # 1.9 -> 1.8 kWh, 166 and 211 iterations) each took a full step from a violation of 3e-3 to 12 at
+    # the point of convergence and spent 90 iterations returning.  A warm start begins close to the
+    # solution, so its filter is kept within 10 times the start's violation (README, "Warm starts").
+    warm_theta_max_fact: float = 10.0
+    # Pedal-overlap penalty weight of warm solves.  The penalty T_d (T_b + T_p) is bilinear: its weight
+    # is negative curvature that IPOPT regularises away at every iteration (2-4 factorisations each).
+    # A warm start begins overlap-free, where weight 1 keeps it so (the result is checked as every
+    # solve is); over ten Marrakesh sweep steps it took 866 iterations against 1,154 at weight 10, the
+    # slowest 141 against 223 (README, "Warm starts").
+    warm_overlap_penalty: float = 1.0
     # A warm start that has not converged by then is abandoned for the cold homotopy (measured warm
     # solves took 28-336 iterations; one that wanders would otherwise burn max_iter).
     warm_max_iter: int = 600
@@ -422,6 +434,7 @@ class LapProblem:
                          "ipopt.warm_start_slack_bound_push": o.warm_bound_push,
                          "ipopt.warm_start_mult_bound_push": o.warm_bound_push,
                          "ipopt.obj_scaling_factor": o.warm_objective_scaling,
+                         "ipopt.theta_max_fact": o.warm_theta_max_fact,
                          "ipopt.mu_strategy": "adaptive", "ipopt.max_iter": o.warm_max_iter}
             else:
                 extra = {"ipopt.mu_init": o.mu_init_cold, "ipopt.mu_strategy": "adaptive"}
@@ -532,7 +545,8 @@ class LapProblem:
         if same_mesh:
             tr = self.transcription("full", "warm")
             if len(sol.primal) == tr.n_x:
-                xopt, info, duals = tr.run(conditions, sol.primal, warm=True, duals=sol.duals)
+                xopt, info, duals = tr.run(conditions, sol.primal, warm=True, duals=sol.duals,
+                                           overlap_penalty=self.options.warm_overlap_penalty)
                 stages.append({**info, "stage": "full-warm"})
                 if info["ipopt_status"] == USER_STOP:
                     return tr, xopt, duals
