@@ -242,3 +242,26 @@ def test_warm_solves_low_overlap_weight_finds_the_same_overlap_free_lap(problem,
         problem.options.warm_overlap_penalty = weight
     _ok(full)
     assert abs(full.lap_time_s - warm.lap_time_s) <= 1e-4 * warm.lap_time_s
+
+
+def test_a_warm_lap_that_overlaps_the_pedals_is_re_solved_at_the_full_weight(problem, laps):
+    """Without the overlap penalty the warm lap drives and brakes together (eq. 32-33 forbid it); the
+    warm solve then repeats from that lap at the full weight, not the cold homotopy, and finds the
+    lap a full-weight warm solve finds."""
+    cond = LapConditions(power_limit_kw=POWER_KW, energy_cap_kwh=0.85 * laps["_e_cold"])
+    weight = problem.options.warm_overlap_penalty
+    try:
+        problem.options.warm_overlap_penalty = 0.0
+        repaired = problem.solve(cond, warm_start=laps["cap80"], cold_fallback=False)
+        problem.options.warm_overlap_penalty = OVERLAP_PENALTY
+        direct = problem.solve(cond, warm_start=laps["cap80"], cold_fallback=False)
+    finally:
+        problem.options.warm_overlap_penalty = weight
+    _ok(repaired)
+    _ok(direct)
+    stages = repaired.stats.stages
+    assert [s["stage"] for s in stages] == ["full-warm", "full-warm-penalty"]
+    assert stages[0]["rejected"] == "pedal overlap" and "rejected" not in stages[1]
+    assert [s["stage"] for s in direct.stats.stages] == ["full-warm"]
+    # Two paths to the same physics: neighbouring local optima, measured 1.3e-4 apart.
+    assert abs(repaired.lap_time_s - direct.lap_time_s) <= 1e-3 * direct.lap_time_s

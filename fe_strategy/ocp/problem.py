@@ -109,8 +109,9 @@ class SolverOptions:
     # Pedal-overlap penalty weight of warm solves.  The penalty T_d (T_b + T_p) is bilinear: its weight
     # is negative curvature that IPOPT regularises away at every iteration (2-4 factorisations each).
     # A warm start begins overlap-free, where weight 1 keeps it so (the result is checked as every
-    # solve is); over ten Marrakesh sweep steps it took 866 iterations against 1,154 at weight 10, the
-    # slowest 141 against 223 (README, "Warm starts").
+    # solve is, and a lap that overlaps is re-solved from itself at the full weight); over ten Marrakesh
+    # sweep steps it took 866 iterations against 1,077 at weight 10, the slowest 141 against 223
+    # (README, "Warm starts").
     warm_overlap_penalty: float = 1.0
     # A warm start that has not converged by then is abandoned for the cold homotopy (measured warm
     # solves took 28-336 iterations; one that wanders would otherwise burn max_iter).
@@ -545,18 +546,24 @@ class LapProblem:
         if same_mesh:
             tr = self.transcription("full", "warm")
             if len(sol.primal) == tr.n_x:
-                xopt, info, duals = tr.run(conditions, sol.primal, warm=True, duals=sol.duals,
-                                           overlap_penalty=self.options.warm_overlap_penalty)
-                stages.append({**info, "stage": "full-warm"})
-                if info["ipopt_status"] == USER_STOP:
-                    return tr, xopt, duals
-                if _final(info):
+                x0, duals0 = sol.primal, sol.duals
+                # The low warm weight first; if its lap overlaps the pedals, once more from that lap at the
+                # full weight (the weight, not the start, may be what let the pedals overlap).
+                weights = dict.fromkeys((self.options.warm_overlap_penalty, OVERLAP_PENALTY))
+                for weight, stage in zip(weights, ("full-warm", "full-warm-penalty"), strict=False):
+                    xopt, info, duals = tr.run(conditions, x0, warm=True, duals=duals0, overlap_penalty=weight)
+                    stages.append({**info, "stage": stage})
+                    if info["ipopt_status"] == USER_STOP:
+                        return tr, xopt, duals
+                    if not _final(info):
+                        return None     # the primal-dual start failed: the cold homotopy
                     if self._overlap_free(tr, xopt):
                         return tr, xopt, duals
-                    # A local optimum with pedal overlap (seen after large condition steps): the cold
-                    # homotopy finds the physical lap.
                     stages[-1]["rejected"] = "pedal overlap"
-                return None     # the primal-dual start failed: the cold homotopy
+                    x0, duals0 = xopt, duals
+                # A local optimum with pedal overlap at the full weight too (seen after large condition
+                # steps): the cold homotopy finds the physical lap.
+                return None
         # Another mesh: a primal start from the interpolated solution.
         tr = self.transcription("full", "cold")
         xopt, info, duals = tr.run(conditions, self._guess_from_solution(tr, sol), warm=False)
