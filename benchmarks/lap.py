@@ -26,10 +26,11 @@ def main() -> None:
     if args.fresh_cache:
         os.environ["FE_STRATEGY_CACHE"] = tempfile.mkdtemp(prefix="fe-bench-")
 
-    from fe_strategy.cars import load_car
+    from fe_strategy.data.cars import load_car
+    from fe_strategy.data.track import load_track
+    from fe_strategy.ocp.conditions import LapConditions
     from fe_strategy.ocp.mesh import Mesh
-    from fe_strategy.ocp.problem import LapConditions, LapProblem
-    from fe_strategy.track import load_track
+    from fe_strategy.ocp.problem import LapProblem
 
     mesh = Mesh(degree=args.degree) if args.intervals is None else Mesh(intervals=args.intervals, degree=args.degree)
     t0 = time.perf_counter()

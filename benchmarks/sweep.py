@@ -31,8 +31,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from fe_strategy.errors import UserError  # noqa: E402
-from fe_strategy.runner import Reporter  # noqa: E402
-from fe_strategy.sweep import build_sweep, parse_values, run_sweep, value_range  # noqa: E402
+from fe_strategy.strategy.curve_store import fit_sweep  # noqa: E402
+from fe_strategy.study.runner import Reporter  # noqa: E402
+from fe_strategy.study.sweep import build_sweep, parse_values, run_sweep, value_range  # noqa: E402
 
 WARM_POINT_TARGET_S = 15.0
 SWEEP_TARGET_S = 180.0
@@ -85,7 +86,7 @@ def run_once(study_path: Path, caps, intervals, workers: int, folder: Path) -> d
     timer = Timer()
     out = folder / f"sweep_w{workers}.h5"
     t0 = time.perf_counter()
-    result = run_sweep(sweep, out, force=True, workers=workers, reporter=timer)
+    result = fit_sweep(run_sweep(sweep, out, force=True, workers=workers, reporter=timer))
     total = time.perf_counter() - t0
     final = {cid: s.lap_time_s for cid, s in result.summaries.items() if s.ok}
     for p in timer.points:

@@ -174,7 +174,7 @@ def synthetic_solution(track, car, mesh, conditions, phases=(), power_scale=1.0)
         "power_friction_brake": np.maximum(f_brake * v - p_regen_mech, 0.0), "power_ress_max": p_lim,
         "ocv": ocv, "resistance": r_ohm, "ax": ax, "ay": ay,
         "steer_rate": np.gradient(curv, s), "torque_drive_rate": np.gradient(torque_drive, s),
-        "torque_paddle_rate": np.gradient(torque_regen, s), "pedal_overlap": np.zeros_like(s),
+        "torque_regen_rate": np.gradient(torque_regen, s), "pedal_overlap": np.zeros_like(s),
         "torque_brake_rate": np.gradient(torque_brake, s),
     }
     return ch, w
@@ -278,7 +278,7 @@ class FakeLapProblem:
 @pytest.fixture
 def fake_problem(monkeypatch):
     """FakeLapProblem with fresh counters, injected as the runner's default problem factory."""
-    import fe_strategy.runner as runner
+    import fe_strategy.study.runner as runner
 
     monkeypatch.setattr(FakeLapProblem, "calls", [])
     monkeypatch.setattr(FakeLapProblem, "builds", 0)

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 import fe_strategy.cli.car  # noqa: F401  (registers `car` on the app until the lead's _register does)
-from fe_strategy.cars import CARS_DIR, Car, load_car, shipped_cars
 from fe_strategy.cli import main
+from fe_strategy.data.cars import CARS_DIR, Car, load_car, shipped_cars
 from fe_strategy.errors import UserError
 
 GEN2_TOML = (CARS_DIR / "gen2.toml").read_text()
@@ -199,7 +199,7 @@ def test_car_info_table(capsys, tmp_path):
 
 
 def test_cli_module_has_no_physics():
-    """The command module only loads, simulates through fe_strategy.simulate and prints."""
+    """The command module only loads, simulates through fe_strategy.model.simulate and prints."""
     source = Path(fe_strategy.cli.car.__file__).read_text()
     for word in ("casadi", "solve_ivp", "numpy"):
         assert word not in source

@@ -4,7 +4,8 @@ import h5py
 import numpy as np
 import pytest
 
-from fe_strategy.analysis.fit import (
+from fe_strategy.errors import UserError
+from fe_strategy.strategy.energy_curve import (
     CurveDomainError,
     EnergyCurve,
     fit_energy_curve,
@@ -12,7 +13,6 @@ from fe_strategy.analysis.fit import (
     read_fit,
     write_fit,
 )
-from fe_strategy.errors import UserError
 
 GEN2 = (2.717, -20.53, 64.13, -97.43, 139.6)  # eq. 54a
 GEN3 = (3.063, -22.32, 67.24, -100.1, 138.3)  # sec. 4.4

@@ -6,10 +6,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from fe_strategy.cars import load_car
+from fe_strategy.data.cars import load_car
 from fe_strategy.model.loads import load_residuals, loads_for_forces
+from fe_strategy.model.simulate import LoadSolver
 from fe_strategy.model.vehicle import VehicleModel, default_params
-from fe_strategy.simulate import LoadSolver
 
 
 @pytest.fixture(scope="module")

@@ -10,13 +10,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fe_strategy.cars import load_car
+from fe_strategy.data.cars import load_car
+from fe_strategy.data.track import load_track
 from fe_strategy.model.battery import thermal_mass_jk
 from fe_strategy.model.powertrain import motor_wheel_torque_limit_nm
+from fe_strategy.ocp.conditions import LapConditions, Phase
+from fe_strategy.ocp.ipopt import SolverOptions
 from fe_strategy.ocp.mesh import Mesh
-from fe_strategy.ocp.problem import OVERLAP_PENALTY, LapConditions, LapProblem, Phase, SolverOptions
+from fe_strategy.ocp.problem import LapProblem
+from fe_strategy.ocp.transcription import OVERLAP_PENALTY
 from fe_strategy.ocp.verify import integrate_intervals
-from fe_strategy.track import load_track
 
 pytestmark = pytest.mark.slow
 
@@ -69,10 +72,10 @@ def test_cold_start_converges_and_reports_statistics(laps):
     _ok(free)
     st = free.stats
     assert st.iterations > 0 and st.n_variables > 1000 and st.n_constraints > 1000
-    assert [s["stage"] for s in st.stages] == ["quasi_static", "full"]
+    assert [s.stage for s in st.stages] == ["quasi_static", "full"]
     assert st.time_in_functions_s > 0 and st.time_in_solver_s > 0
     # A 1.47 km circuit with 200 kW: a lap of tens of seconds at a sensible mean speed.
-    mean_speed = free.s[-1] / free.lap_time_s
+    mean_speed = free["s"][-1] / free.lap_time_s
     assert 20.0 < mean_speed < 60.0
     # A local optimum, if any, is close: within 2 % of the lap re-solved from its capped neighbour.
     assert free.lap_time_s <= 1.02 * laps["free"].lap_time_s
@@ -146,8 +149,8 @@ def test_without_thermal_cap_the_lap_does_not_depend_on_soc_or_temperature(laps)
     free, other = laps["free"], laps["soc50"]
     assert other.lap_time_s == pytest.approx(free.lap_time_s, rel=5e-4)
     # ... but the battery does: more heat at half charge (higher resistance) from a warmer start.
-    assert other.soc[0] == pytest.approx(0.5)
-    assert other.t_batt_c[0] == pytest.approx(35.0)
+    assert other["soc"][0] == pytest.approx(0.5)
+    assert other["t_batt_c"][0] == pytest.approx(35.0)
 
 
 def test_binding_thermal_cap_slows_the_lap_and_depends_on_soc(laps):
@@ -163,7 +166,7 @@ def test_collocated_trajectory_against_an_independent_implicit_integration(probl
     _ok(sol)
     grid = problem.grid
     d = grid.degree
-    omega = sol.wheel_speed
+    omega = sol["wheel_speed"]
     # Intervals with every wheel turning: at a locked wheel (omega at its bound 0) the brake torque is
     # the static friction the NLP chose, which an ODE with the pedal torque does not reproduce.
     turning = [k for k in range(grid.n_intervals) if omega[k * d:k * d + d + 1].min() > 1.0]
@@ -219,8 +222,8 @@ def test_without_cold_fallback_a_declined_warm_start_is_failed_at_once(problem, 
     warm = problem.solve(LapConditions(power_limit_kw=POWER_KW, energy_cap_kwh=0.88 * laps["_e_cold"]),
                          warm_start=laps["cap90"], cold_fallback=False)
     _ok(warm)
-    assert [s["stage"] for s in warm.stats.stages][0] == "full-warm"
-    assert "quasi_static" not in [s["stage"] for s in warm.stats.stages]
+    assert [s.stage for s in warm.stats.stages][0] == "full-warm"
+    assert "quasi_static" not in [s.stage for s in warm.stats.stages]
 
 
 def test_warm_solves_low_overlap_weight_finds_the_same_overlap_free_lap(problem, laps):
@@ -260,8 +263,8 @@ def test_a_warm_lap_that_overlaps_the_pedals_is_re_solved_at_the_full_weight(pro
     _ok(repaired)
     _ok(direct)
     stages = repaired.stats.stages
-    assert [s["stage"] for s in stages] == ["full-warm", "full-warm-penalty"]
-    assert stages[0]["rejected"] == "pedal overlap" and "rejected" not in stages[1]
-    assert [s["stage"] for s in direct.stats.stages] == ["full-warm"]
+    assert [s.stage for s in stages] == ["full-warm", "full-warm-penalty"]
+    assert stages[0].rejected == "pedal overlap" and stages[1].rejected is None
+    assert [s.stage for s in direct.stats.stages] == ["full-warm"]
     # Two paths to the same physics: neighbouring local optima, measured 1.3e-4 apart.
     assert abs(repaired.lap_time_s - direct.lap_time_s) <= 1e-3 * direct.lap_time_s

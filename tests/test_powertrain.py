@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fe_strategy.cars import load_car
+from fe_strategy.data.cars import load_car
 from fe_strategy.model import powertrain
 from fe_strategy.model.loads import loads_for_forces
 from fe_strategy.model.vehicle import OUTPUT_NAMES, VehicleModel, default_params

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import fe_strategy
-from fe_strategy import results
-from fe_strategy.analysis.fit import EnergyCurve, read_fit, write_fit
 from fe_strategy.ocp.solution import CHANNELS
-from fe_strategy.spec import load_study, resolve_study
+from fe_strategy.strategy.energy_curve import EnergyCurve, read_fit, write_fit
+from fe_strategy.study import store as results
+from fe_strategy.study.spec import load_study, resolve_study
 
 CASES = """\
 [defaults]
@@ -36,7 +36,10 @@ resistance_scale = 1.2
 """
 
 WHEEL_CHANNELS = ("wheel_speed", "normal_load")
-SCALAR_CHANNELS = [c for c in CHANNELS if c not in WHEEL_CHANNELS]
+# The schema README promises for every solved case (the other channels are checked for a unit only).
+SCALAR_CHANNELS = ["s", "t", "x", "y", "n", "xi", "u", "v", "yaw_rate", "steer", "torque_drive", "torque_brake",
+                   "torque_regen", "power_ress", "power_drive", "power_regen", "current", "q_irr", "q_rev", "q_cool",
+                   "t_batt_c", "soc", "energy_j", "track_w_left", "track_w_right"]
 
 
 def direct_solutions(fake, study_path):
@@ -84,7 +87,7 @@ def test_round_trip_solve_file_show_json(cli, fake_problem, write_study, tmp_pat
 
 
 def test_file_schema(fake_problem, write_study, tmp_path):
-    from fe_strategy.runner import run_study
+    from fe_strategy.study.runner import run_study
 
     study = write_study(CASES, name="schema")
     out = tmp_path / "schema.h5"
@@ -118,7 +121,7 @@ def test_file_schema(fake_problem, write_study, tmp_path):
 
 
 def test_load_solution_rebuilds_the_lap(fake_problem, write_study, tmp_path):
-    from fe_strategy.runner import run_study
+    from fe_strategy.study.runner import run_study
 
     study = write_study(CASES, name="load")
     out = tmp_path / "load.h5"
@@ -179,7 +182,7 @@ def test_missing_file_and_missing_case(cli, fake_problem, write_study, tmp_path)
 
 
 def test_fits_group_is_preserved(fake_problem, write_study, tmp_path):
-    from fe_strategy.runner import run_study
+    from fe_strategy.study.runner import run_study
 
     study = write_study(CASES, name="fits")
     out = tmp_path / "fits.h5"
@@ -195,7 +198,7 @@ def test_fits_group_is_preserved(fake_problem, write_study, tmp_path):
 
 def test_interrupted_write_leaves_the_previous_file(fake_problem, write_study, tmp_path, monkeypatch):
     """A crash between writing the temporary file and renaming it: the old file is intact and readable."""
-    from fe_strategy.runner import run_study
+    from fe_strategy.study.runner import run_study
 
     study = write_study(CASES, name="crash")
     out = tmp_path / "crash.h5"

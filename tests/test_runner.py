@@ -8,17 +8,11 @@ import time
 import h5py
 import pytest
 
-from fe_strategy import results
-from fe_strategy.parallel import ProcessBackend, SerialBackend, WorkerLost
-from fe_strategy.runner import (
-    POWER_MISMATCH,
-    CaseTask,
-    case_distance,
-    nearest_case,
-    plan_chains,
-    run_study,
-    solve_order,
-)
+from fe_strategy.study import store as results
+from fe_strategy.study.chains import CaseTask, plan_chains, solve_order
+from fe_strategy.study.parallel import ProcessBackend, SerialBackend, WorkerLost
+from fe_strategy.study.runner import run_study
+from fe_strategy.study.warm_start import POWER_MISMATCH, case_distance, nearest_case
 
 SWEEP = """\
 [defaults]
@@ -241,7 +235,7 @@ def test_plan_chains_split_the_solve_order():
 def test_workers_2_gives_the_serial_results(cli, fake_problem, write_study, tmp_path, monkeypatch):
     """With results that depend on the warm-start chain (as the real OCP's local optima do), serial and
     two workers still agree exactly: the chains depend on the cases only."""
-    import fe_strategy.runner as runner
+    import fe_strategy.study.runner as runner
 
     monkeypatch.setattr(runner, "CHAIN_CASES", 2)
     monkeypatch.setenv("FE_FAKE_LOCAL_OPTIMA", "1")

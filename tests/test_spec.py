@@ -7,11 +7,12 @@ from pathlib import Path
 import pytest
 
 from fe_strategy.errors import UserError
+from fe_strategy.ocp.conditions import LapConditions, Phase
 from fe_strategy.ocp.mesh import Mesh
-from fe_strategy.ocp.problem import LapConditions, Phase
-from fe_strategy.spec import expand_cases, grid_case_id, load_study, parse_study, resolve_study
+from fe_strategy.study.spec import expand_cases, grid_case_id, load_study, parse_study, resolve_study
 
 REPO = Path(__file__).resolve().parents[1]
+from fe_strategy.data.track import TRACKS_DIR  # noqa: E402
 
 GOOD = """\
 [defaults]
@@ -136,7 +137,8 @@ def test_resolution_to_lap_conditions():
     study = resolve_study(spec)
     a, b, c = study.cases
     car = a.car
-    assert a.conditions == LapConditions(power_limit_kw=car.power_limit_kw("qualifying"), soc0=1.0, t_batt0_c=30.0,
+    assert a.conditions == LapConditions(power_mode="qualifying", power_limit_kw=car.power_limit_kw("qualifying"),
+                                         soc0=1.0, t_batt0_c=30.0,
                                          t_ambient_c=30.0, cooling_scale=car.cooling.cooling_scale)
     assert a.fields["power_mode"] == "qualifying" and a.fields["t_batt0_c"] == 30.0  # battery at the ambient
     assert b.conditions == LapConditions(power_limit_kw=150.0, energy_cap_kwh=1.6, delta_t_cap_k=1.5, soc0=0.5,
@@ -163,7 +165,7 @@ def test_mesh_override_and_car_overrides():
 
 def test_relative_track_path_is_relative_to_the_study(tmp_path):
     (tmp_path / "sub").mkdir()
-    src = REPO / "tracks" / "test_circuit.toml"
+    src = TRACKS_DIR / "test_circuit.toml"
     (tmp_path / "sub" / "my_circuit.toml").write_text(src.read_text().replace('name = "test_circuit"',
                                                                                'name = "my_circuit"'))
     study = tmp_path / "sub" / "s.toml"

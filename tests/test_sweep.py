@@ -14,10 +14,11 @@ import h5py
 import numpy as np
 import pytest
 
-from fe_strategy import results
-from fe_strategy.analysis.fit import FIT_GROUP, read_fit
-from fe_strategy.runner import run_study
-from fe_strategy.sweep import build_sweep, run_sweep, value_range
+from fe_strategy.strategy.curve_store import fit_sweep
+from fe_strategy.strategy.energy_curve import FIT_GROUP, read_fit
+from fe_strategy.study import store as results
+from fe_strategy.study.runner import run_study
+from fe_strategy.study.sweep import build_sweep, run_sweep, value_range
 
 BINDING_CAPS = [0.38, 0.4, 0.42, 0.44, 0.46, 0.48]
 FREE_CAP = 0.8
@@ -95,12 +96,12 @@ def test_serial_local_parallel_and_dask_agree(fake_problem, write_study, tmp_pat
     monkeypatch.setenv("FE_FAKE_LOCAL_OPTIMA", "1")
     study = write_study(BASE, name="par")
     caps = [*BINDING_CAPS, FREE_CAP]
-    serial = run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "serial.h5")
+    serial = fit_sweep(run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "serial.h5"))
     assert len(fake_problem.calls) >= len(caps)
-    local = run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "local.h5", workers=2)
+    local = fit_sweep(run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "local.h5", workers=2))
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
-        dask = run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "dask.h5",
-                         scheduler=cl.scheduler_address)
+        dask = fit_sweep(run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "dask.h5",
+                                   scheduler=cl.scheduler_address))
     ref = _laps(serial.path)
     # Seven points, chains of at most five: two chains, two cold starts, in every run.
     assert sum(not s.warm_start_from for s in serial.summaries.values()) == 2
@@ -121,7 +122,7 @@ def test_boundary_polish_replaces_a_slower_cold_start(fake_problem, write_study,
     caps = [*BINDING_CAPS, FREE_CAP]
     sweep = build_sweep(study, "energy", values=caps)
     unpolished = run_study(sweep.study, tmp_path / "raw.h5", polish=False)
-    run = run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "polished.h5")
+    run = fit_sweep(run_sweep(build_sweep(study, "energy", values=caps), tmp_path / "polished.h5"))
     raw, laps = _laps(unpolished.path), _laps(run.path)
     # Chains: 0.8, 0.48, 0.46, 0.44 then 0.42 (cold, slow), 0.4, 0.38.
     assert run.run.polished == ["e0.42", "e0.4", "e0.38"]

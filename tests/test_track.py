@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from fe_strategy.track import load_track, shipped_tracks
+from fe_strategy.data.track import load_track, shipped_tracks
 
 R_EARTH_M = 6371008.8
 

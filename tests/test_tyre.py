@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from fe_strategy.cars import load_car
+from fe_strategy.data.cars import load_car
 from fe_strategy.model import tyre
 from fe_strategy.model.loads import loads_for_forces
 from fe_strategy.model.vehicle import OUTPUT_NAMES, VehicleModel, default_params

@@ -10,8 +10,8 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from fe_strategy import simulate
-from fe_strategy.cars import load_car
+from fe_strategy.data.cars import load_car
+from fe_strategy.model import simulate
 from fe_strategy.model.loads import loads_for_forces
 from fe_strategy.model.vehicle import VehicleModel, default_params
 

@@ -1,42 +1,40 @@
 """The `fe-strategy` command line: typer commands only, no logic.
 
-Each command group lives in its own module and registers itself on ``app``.
+Each command group lives in its own module and registers itself on ``fe_strategy.cli.app.app``.
+``main`` is the console entry point: it sets the process's thread variables before any numerical
+library loads (the library itself never touches the environment), registers the groups and turns a
+user error into one line and exit code 2.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 
-import typer
+from fe_strategy.errors import OptionError, UserError
 
-from fe_strategy.errors import UserError
-
-app = typer.Typer(
-    name="fe-strategy",
-    help="Formula E race-strategy study runner (minimum-lap-time optimal control with energy and "
-    "battery-thermal limits).",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
+# MUMPS inside IPOPT runs far faster single-threaded on small machines (docs/decisions.md, "Threads").
+THREAD_VARIABLES = {"OMP_NUM_THREADS": "1"}
 
 
-def _register() -> None:
-    # Imported here so that each group's module stays import-light and self-contained.
-    from fe_strategy.cli import batch as _batch  # noqa: F401
-    from fe_strategy.cli import car as _car  # noqa: F401
-    from fe_strategy.cli import race as _race  # noqa: F401
-    from fe_strategy.cli import raceplan as _raceplan  # noqa: F401
-    from fe_strategy.cli import solve as _solve  # noqa: F401
-    from fe_strategy.cli import sweep as _sweep  # noqa: F401
-    from fe_strategy.cli import track as _track  # noqa: F401
+def _register():
+    # Imported after the thread variables are set: numpy and casadi read them when they load.
+    from fe_strategy.cli import batch, car, race, raceplan, solve, sweep, track  # noqa: F401
+    from fe_strategy.cli.app import app
+
+    return app
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: turns UserError into one line on stderr and exit code 2."""
-    _register()
+    """Console entry point."""
+    for name, value in THREAD_VARIABLES.items():
+        os.environ.setdefault(name, value)  # a user who exports their own value keeps it
+    app = _register()
     try:
         app(args=argv)
+    except OptionError as exc:  # the library names the argument; the command line names its flag
+        print(f"error: {exc.worded_for()}", file=sys.stderr)
+        sys.exit(exc.exit_code)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(exc.exit_code)

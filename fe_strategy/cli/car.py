@@ -10,9 +10,9 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from fe_strategy import simulate
-from fe_strategy.cars import Car, load_car, shipped_cars
-from fe_strategy.cli import app
+from fe_strategy.cli.app import app
+from fe_strategy.data.cars import Car, load_car, shipped_cars
+from fe_strategy.model import simulate
 
 car_app = typer.Typer(help="Cars: list the shipped cars, show a car's parameters and performance.",
                       no_args_is_help=True)

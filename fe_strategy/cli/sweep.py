@@ -1,7 +1,7 @@
 """`fe-strategy sweep energy | thermal | param` and `fe-strategy fit` (commands only, no logic).
 
-The logic is in fe_strategy.sweep (building and running a sweep), fe_strategy.analysis.fit_store (the
-energy curve of a results file) and fe_strategy.parallel (local processes, Dask).
+The logic is in fe_strategy.study.sweep (building and running a sweep), fe_strategy.strategy.curve_store (the
+energy curve of a results file) and fe_strategy.study.parallel (local processes, Dask).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from fe_strategy.cli import app
+from fe_strategy.cli.app import app
 from fe_strategy.cli.solve import _console, _fmt, _RichReporter, _whole_number
 
 sweep_app = typer.Typer(
@@ -142,8 +142,9 @@ def _fit_lines(fitted, where: str) -> list[str]:
 
 def _run(kind: str, study: Path, parameter, values, lo, hi, step, out, workers, scheduler, force, mesh_intervals,
          case, uncapped: bool = False, degree: str = "4") -> None:
-    from fe_strategy.parallel import check_scheduler_address
-    from fe_strategy.sweep import VALUES_OPTION, build_sweep, run_sweep, sweep_values
+    from fe_strategy.strategy.curve_store import fit_sweep
+    from fe_strategy.study.parallel import check_scheduler_address
+    from fe_strategy.study.sweep import VALUES_OPTION, build_sweep, run_sweep, sweep_values
 
     n_workers = _whole_number(workers, "--workers", 1, 256)
     k = _whole_number(mesh_intervals, "--mesh-intervals", 8, 20000)
@@ -154,8 +155,8 @@ def _run(kind: str, study: Path, parameter, values, lo, hi, step, out, workers, 
     sweep = build_sweep(study, kind, parameter, chosen, case=case, mesh_intervals=k, uncapped=uncapped)
     reporter = _SweepReporter(_console(stderr=True), sweep)
     try:
-        result = run_sweep(sweep, out, force=force, workers=n_workers, scheduler=scheduler, reporter=reporter,
-                           degree=deg)
+        result = fit_sweep(run_sweep(sweep, out, force=force, workers=n_workers, scheduler=scheduler,
+                                     reporter=reporter), degree=deg)
     except KeyboardInterrupt:
         target = reporter.out or out or "the results file"
         print(f"interrupted: the points finished so far are stored in {target}; run the same command again to "
@@ -231,8 +232,8 @@ def fit(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of text."),
 ) -> None:
     """Print the energy curve t_lap(E) of a results file, or (re)fit it from the file's cases and store it."""
-    from fe_strategy import results
-    from fe_strategy.analysis.fit_store import fit_file, read_stored_fit, store_fit
+    from fe_strategy.strategy.curve_store import fit_file, read_stored_fit, store_fit
+    from fe_strategy.study import store as results
 
     deg = _whole_number(degree, "--degree", 1, 10)
     results.check_results_file(file)

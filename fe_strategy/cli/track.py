@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from fe_strategy.cli import app
+from fe_strategy.cli.app import app
 
 track_app = typer.Typer(help="Circuits: list, inspect and plot the track model.", no_args_is_help=True)
 app.add_typer(track_app, name="track")
@@ -41,7 +41,7 @@ def _console() -> Console:
 
 
 def _load(name_or_path: str, width_m: float | None):
-    from fe_strategy.track import load_track
+    from fe_strategy.data.track import load_track
 
     return load_track(name_or_path, width_m=width_m)
 
@@ -49,9 +49,9 @@ def _load(name_or_path: str, width_m: float | None):
 @track_app.command("list")
 def list_tracks() -> None:
     """List the shipped circuits with length and source."""
-    from fe_strategy.track import shipped_tracks
+    from fe_strategy.data.track import shipped_tracks
 
-    table = Table(title="shipped circuits (tracks/)")
+    table = Table(title="shipped circuits")
     for col in ("name", "length [m]", "title", "source"):
         table.add_column(col, overflow="fold")
     for name in shipped_tracks():
@@ -101,7 +101,7 @@ def plot(name_or_path: str = typer.Argument(..., help="Shipped circuit name or p
 def summary(plot_dir: Path | None = typer.Option(None, "--plot-dir",
                                                  help="Also write DIR/<name>.png for each circuit")) -> None:
     """Table of every shipped circuit (the `track info` numbers); optionally their figures."""
-    from fe_strategy.track import shipped_tracks
+    from fe_strategy.data.track import shipped_tracks
 
     table = Table(title="shipped circuits")
     table.add_column("name")

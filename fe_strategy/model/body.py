@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import casadi as ca
 
-from fe_strategy.cars import Car
+from fe_strategy.data.cars import Car
 
 
 def aero_downforce(car: Car, u):

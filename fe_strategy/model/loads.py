@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fe_strategy.cars import Car
+from fe_strategy.data.cars import Car
 from fe_strategy.model.body import aero_downforce
 
 

@@ -20,7 +20,7 @@ import math
 
 import casadi as ca
 
-from fe_strategy.cars import Car
+from fe_strategy.data.cars import Car
 from fe_strategy.model.smooth import smooth_max, smooth_min, smooth_pos
 
 TORQUE_EPS_NM = 2.0      # smoothing of the regen-capacity min (N m per wheel): < 0.2 % of the limits

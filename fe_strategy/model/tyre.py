@@ -10,7 +10,7 @@ import math
 
 import casadi as ca
 
-from fe_strategy.cars import Tyre
+from fe_strategy.data.cars import Tyre
 
 # Wheel positions in body axes: (x from the CG, y from the centreline).  Used for slips and moments.
 WHEELS = (1, 2, 3, 4)

@@ -18,7 +18,7 @@ from functools import cached_property
 
 import casadi as ca
 
-from fe_strategy.cars import Car
+from fe_strategy.data.cars import Car
 from fe_strategy.model import battery, body, loads, powertrain, tyre
 
 STATE_NAMES = ("u", "v", "yaw_rate", "omega1", "omega2", "omega3", "omega4", "t_batt_k", "soc")

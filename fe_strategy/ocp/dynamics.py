@@ -15,18 +15,20 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from fe_strategy.cars import Car
+from fe_strategy.data.cars import Car
 from fe_strategy.model import curvilinear
 from fe_strategy.model.powertrain import motor_wheel_speed_limit_rads
 from fe_strategy.model.tyre import wheel_positions
 from fe_strategy.model.vehicle import evaluate
-from fe_strategy.ocp import scaling
+from fe_strategy.ocp import variables
+from fe_strategy.ocp.conditions import PARAMETERS
 
 # No pedal overlap (eq. 32-33): drive torque T_d >= 0 and the two braking torques (pedal T_b <= 0,
 # regen paddle T_p <= 0) are separate inputs; their complementarity T_d (T_b + T_p) = 0 is imposed by
 # an exact penalty in the cost (``overlap`` below), which IPOPT handles far better than the relaxed
 # constraint T_d T_b >= -eps (that leaves a feasible slab of width eps next to every bound).
 BATTERY_POWER_MARGIN = 0.95   # RESS power stays below 95 % of U_oc^2 / 4R
+POWER_SCALE_W = 1.0e5         # power constraints in units of 100 kW
 
 PATH_FULL = ("load_37", "load_38", "load_39", "load_40", "power_ress", "power_motor_rear",
              "battery_power_margin", "motor_speed_rear", "motor_speed_front")
@@ -65,18 +67,18 @@ def build_node_functions(car: Car, variant: str = "full") -> NodeFunctions:
     if variant not in ("full", "quasi_static"):
         raise ValueError(variant)
     qs = variant == "quasi_static"
-    state_names = scaling.QS_STATES if qs else scaling.STATES
-    alg_names = scaling.QS_ALGEBRAIC if qs else scaling.ALGEBRAIC
+    state_names = variables.names("state", variant)
+    alg_names = variables.names("algebraic", variant)
     path_names = PATH_QS if qs else PATH_FULL
-    x_scale = scaling.scale_vector(car, state_names)
-    w_scale = scaling.scale_vector(car, scaling.CONTROLS)
-    z_scale = scaling.scale_vector(car, alg_names)
-    nx, nw, nz = len(state_names), len(scaling.CONTROLS), len(alg_names)
+    x_scale = variables.scale_vector(car, state_names)
+    w_scale = variables.scale_vector(car, variables.CONTROLS)
+    z_scale = variables.scale_vector(car, alg_names)
+    nx, nw, nz = len(state_names), len(variables.CONTROLS), len(alg_names)
 
     xs = ca.SX.sym("xs", nx)
     ws = ca.SX.sym("ws", nw)
     zs = ca.SX.sym("zs", nz)
-    p = ca.SX.sym("p", len(scaling.PARAMS))
+    p = ca.SX.sym("p", len(PARAMETERS))
     curv = ca.SX.sym("curvature")
     x = xs * x_scale
     w = ws * w_scale
@@ -110,9 +112,8 @@ def build_node_functions(car: Car, variant: str = "full") -> NodeFunctions:
 
 def pedal_overlap(car: Car, X: dict):
     """Scaled pedal overlap (T_d / T_s)(-(T_b + T_p) / T_s) >= 0, zero when eq. 32-33 hold."""
-    nom = scaling.nominal_values(car)
-    t_s = nom["torque_drive"]
-    return (X["torque_drive"] / t_s) * (-(X["torque_brake"] + X["torque_paddle"]) / t_s)
+    t_s = variables.motor_torque_scale_nm(car)
+    return (X["torque_drive"] / t_s) * (-(X["torque_brake"] + X["torque_regen"]) / t_s)
 
 
 def _vehicle_vectors(car: Car, X: dict, Z: dict, p: list, qs: bool):
@@ -125,7 +126,7 @@ def _vehicle_vectors(car: Car, X: dict, Z: dict, p: list, qs: bool):
     vx = [X["u"], X["v"], X["yaw_rate"], *omega, t_b0 + X["dt_batt"], soc0 + X["dsoc"]]
     fz = [Z[f"fz{i}"] for i in range(1, 5)]
     # The model's signed rear-motor torque: drive (>= 0) plus regen paddle (<= 0).
-    inp = [X["steer"], X["torque_drive"] + X["torque_paddle"], X["torque_brake"]]
+    inp = [X["steer"], X["torque_drive"] + X["torque_regen"], X["torque_brake"]]
     return vx, fz, inp, [t_amb, r_scale, c_scale], omega
 
 
@@ -141,14 +142,13 @@ def _node_equations(car: Car, X: dict, Z: dict, w, p, curv, qs: bool):
         "u": sf * xdot[0], "v": sf * xdot[1], "yaw_rate": sf * xdot[2],           # eq. 8-10 in s
         "dt_batt": sf * xdot[7], "dsoc": sf * xdot[8],                           # eq. 43, SOC
         "energy": sf * e["power_ress"],                                          # net RESS energy
-        "steer": w[0], "torque_drive": w[1], "torque_paddle": w[2], "torque_brake": w[3],
+        "steer": w[0], "torque_drive": w[1], "torque_regen": w[2], "torque_brake": w[3],
     }
     if not qs:
         for i in range(4):
             derivs[f"omega{i + 1}"] = sf * xdot[3 + i]                          # eq. 28-31 in s
-    nom = scaling.nominal_values(car)
     dl = car.driveline
-    ps = scaling.POWER_SCALE_W
+    ps = POWER_SCALE_W
     w_rear = motor_wheel_speed_limit_rads(dl.gear_ratio_rear, dl.motor_rear_max_speed_rpm)
     w_front = motor_wheel_speed_limit_rads(dl.gear_ratio_front, dl.motor_front_max_speed_rpm)
     g = {
@@ -161,7 +161,7 @@ def _node_equations(car: Car, X: dict, Z: dict, w, p, curv, qs: bool):
         "motor_speed_front": 0.5 * (omega[0] + omega[1]) / w_front,
     }
     if qs:
-        t_nom = nom["torque_drive"]
+        t_nom = variables.motor_torque_scale_nm(car)
         j = [car.wheels.wheel_inertia_front_kgm2] * 2 + [car.wheels.wheel_inertia_rear_kgm2] * 2
         for i in range(4):
             # J omega_dot = T_i - F_xi R = 0: the wheel torque balance of eq. 28-31 without inertia.

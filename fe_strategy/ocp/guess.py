@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from fe_strategy.cars import Car
+from fe_strategy.data.cars import Car
 from fe_strategy.model.body import aero_downforce, aero_drag, rolling_resistance
 from fe_strategy.model.loads import loads_for_forces
 from fe_strategy.model.powertrain import motor_wheel_speed_limit_rads, motor_wheel_torque_limit_nm
@@ -210,12 +210,12 @@ def quasi_static_guess(track, car: Car, s_nodes: np.ndarray, power_limit_kw: flo
     out = {
         "n": n_line, "xi": xi_line, "u": u, "v": zeros, "yaw_rate": yaw,
         "dt_batt": zeros, "dsoc": zeros, "energy": energy, "time": time,  # time: for reference only
-        "steer": steer, "torque_drive": np.maximum(t_motor, 0.0), "torque_paddle": np.minimum(t_motor, 0.0),
+        "steer": steer, "torque_drive": np.maximum(t_motor, 0.0), "torque_regen": np.minimum(t_motor, 0.0),
         "torque_brake": t_brake,
     }
     for i in range(4):
         out[f"fz{i + 1}"] = fz[:, i]
         out[f"kappa{i + 1}"] = kappa[:, i]
-    for name in ("steer", "torque_drive", "torque_paddle", "torque_brake"):
+    for name in ("steer", "torque_drive", "torque_regen", "torque_brake"):
         out[f"{name}_rate"] = np.gradient(out[name], s_nodes)
     return out

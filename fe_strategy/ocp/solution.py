@@ -2,33 +2,71 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
+from enum import StrEnum
 
 import numpy as np
 
-# Trajectory channels of a LapSolution (and of the HDF5 case groups), with units.
-CHANNELS: dict[str, str] = {
-    "s": "m", "t": "s", "x": "m", "y": "m", "n": "m", "xi": "rad", "u": "m/s", "v": "m/s",
-    "yaw_rate": "rad/s", "wheel_speed": "rad/s", "steer": "rad",
-    "torque_drive": "N m", "torque_brake": "N m", "torque_regen": "N m", "normal_load": "N",
+from fe_strategy.ocp.ipopt import OK_STATUSES, USER_STOP
+from fe_strategy.ocp.variables import channel_units
+
+# Channels computed from the model's outputs at the nodes (the variables' own channels and units are
+# declared with them in ``fe_strategy.ocp.variables``).  Every channel is stored with its unit.
+DERIVED_CHANNELS: dict[str, str] = {
+    "s": "m", "t": "s", "x": "m", "y": "m",
     "power_ress": "W", "power_drive": "W", "power_regen": "W", "current": "A",
-    "q_irr": "W", "q_rev": "W", "q_cool": "W", "t_batt_c": "degC", "soc": "-", "energy_j": "J",
-    "track_w_left": "m", "track_w_right": "m",
-}
-# Further channels kept for analysis and plots (also stored).
-EXTRA_CHANNELS: dict[str, str] = {
-    "curvature": "1/m", "kappa": "-", "alpha": "rad", "fx": "N", "fy": "N",
+    "q_irr": "W", "q_rev": "W", "q_cool": "W", "track_w_left": "m", "track_w_right": "m",
+    "curvature": "1/m", "alpha": "rad", "fx": "N", "fy": "N",
     "regen_rear": "N m", "regen_front": "N m", "friction_rear": "N m", "friction_front": "N m",
     "power_motor_rear": "W", "power_motor_front": "W", "ax": "m/s^2", "ay": "m/s^2",
     "power_friction_brake": "W", "power_ress_max": "W", "ocv": "V", "resistance": "ohm",
-    "steer_rate": "rad/m", "torque_drive_rate": "N m/m", "torque_paddle_rate": "N m/m",
-    "torque_brake_rate": "N m/m", "pedal_overlap": "N^2 m^2",
-    # Units of the remaining channels LapProblem returns (added with the study runner, which stores and
-    # exports every channel with its unit).
-    "sf": "s/m", "power_drive_ress": "W", "power_regen_ress": "W", "combined_slip": "-",
+    "pedal_overlap": "N^2 m^2", "sf": "s/m", "power_drive_ress": "W", "power_regen_ress": "W",
+    "combined_slip": "-",
 }
+#: Every channel of a LapSolution with its unit.
+CHANNELS: dict[str, str] = {**channel_units(), **DERIVED_CHANNELS}
+#: Channels renamed since results files were first written: old name -> name.
+RENAMED_CHANNELS = {"torque_paddle_rate": "torque_regen_rate"}
 
 STATUSES = ("optimal", "acceptable", "infeasible", "failed")
+
+
+class Stage(StrEnum):
+    """The stages a solve may run (stored by value)."""
+
+    QUASI_STATIC = "quasi_static"               # cold homotopy, quasi-static wheels, from the guess
+    FULL = "full"                               # cold homotopy, the 7-DOF car
+    WARM = "full-warm"                          # primal-dual warm start at the warm overlap weight
+    WARM_PENALTY = "full-warm-penalty"          # the same from its own lap at the full weight
+    PRIMAL = "full-primal"                      # a primal start from a solution of another mesh
+    OVERLAP_PENALTY = "full-overlap-penalty"    # a converged lap that overlapped, at ten times the weight
+
+
+@dataclass
+class SolveStage:
+    """One IPOPT run of a solve."""
+
+    stage: str                       # a Stage value (other text for stages of a test double)
+    ipopt_status: str = ""
+    iterations: int = 0
+    wall_s: float = 0.0
+    functions_s: float = 0.0         # IPOPT's time in NLP function evaluations
+    solver_s: float = 0.0            # the rest (linear algebra, MUMPS)
+    warm: bool = False
+    n_intervals: int = 0
+    rejected: str | None = None      # why a converged stage was not taken (e.g. pedal overlap)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> SolveStage:
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["stage"] = str(self.stage)
+        if out["rejected"] is None:
+            del out["rejected"]
+        return out
 
 
 @dataclass
@@ -42,11 +80,25 @@ class SolveStats:
     time_in_solver_s: float          # the rest (linear algebra, MUMPS)
     n_variables: int
     n_constraints: int
-    stages: list[dict] = field(default_factory=list)   # per stage: name, status, iterations, times
+    stages: list[SolveStage] = field(default_factory=list)
+
+    def __post_init__(self):
+        self.stages = [st if isinstance(st, SolveStage) else SolveStage.from_dict(st) for st in self.stages]
 
     @property
     def ok(self) -> bool:
-        return self.status in ("optimal", "acceptable")
+        return self.status in OK_STATUSES
+
+    @property
+    def warm_started(self) -> bool:
+        """False when the result came from the cold homotopy (a warm start may be declined or abandoned:
+        the stages then include the quasi-static stage)."""
+        return not any(st.stage == Stage.QUASI_STATIC for st in self.stages)
+
+    @property
+    def user_stopped(self) -> bool:
+        """Ctrl-C (or SIGTERM) interrupted one of the stages."""
+        return self.ipopt_status == USER_STOP or any(st.ipopt_status == USER_STOP for st in self.stages)
 
 
 @dataclass
@@ -58,11 +110,17 @@ class LapSolution:
     primal: np.ndarray | None = None          # scaled NLP solution (warm starts on the same mesh)
     duals: tuple[np.ndarray, np.ndarray] | None = None
 
-    def __getattr__(self, name):
-        channels = self.__dict__.get("channels", {})
-        if name in channels:
-            return channels[name]
-        raise AttributeError(name)
+    def __getitem__(self, channel: str) -> np.ndarray:
+        """A channel by name (``sol["u"]``); an unknown name is a KeyError naming the known ones."""
+        try:
+            return self.channels[channel]
+        except KeyError:
+            raise KeyError(f"no channel {channel!r}; channels: {', '.join(sorted(self.channels))}") from None
+
+    def unit(self, channel: str) -> str:
+        """The unit of a channel."""
+        self[channel]
+        return CHANNELS.get(channel, "")
 
     # ---- lap figures ------------------------------------------------------------------------
     def integrate_s(self, values: np.ndarray) -> float:

@@ -5,7 +5,7 @@ implicit, stiffly stable method (scipy's Radau, restarted at the interval's firs
 collocated state), with the driver inputs taken from the solution's collocation polynomial on that
 interval and the normal loads solved from eq. 37-40 at every evaluation (a Newton root finder, not the
 solution's values).  The integrated states at the interval's end are compared with the collocated
-ones, in the scaled units of ``scaling`` (u in 50 m/s, a wheel speed in 50 m/s / R, dT in 1 K ...).
+ones, in the scaled units of ``variables`` (u in 50 m/s, a wheel speed in 50 m/s / R, dT in 1 K ...).
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from fe_strategy.ocp import scaling
+from fe_strategy.ocp import variables
 from fe_strategy.ocp.collocation import radau_scheme
-from fe_strategy.ocp.problem import LapConditions
+from fe_strategy.ocp.conditions import LapConditions
 
 N_LOAD_RESIDUALS = 4     # the first path outputs of the node function are eq. 37-40
 
@@ -42,10 +42,10 @@ def integrate_intervals(problem, solution, intervals: list[int], rtol: float = 1
     if solution.primal is None:
         raise ValueError("the solution carries no NLP vector (solve it in this process to verify it)")
     tr = problem.transcription("full")
-    nf = tr.nf
+    nf = tr.node_functions
     values = tr.unpack(solution.primal)
     names = nf.state_names
-    inputs = list(scaling.INPUT_STATES)
+    inputs = list(variables.INPUT_STATES)
     dyn = [n for n in names if n not in inputs]
     idx_dyn = [names.index(n) for n in dyn]
     x_scale, z_scale = nf.x_scale, nf.z_scale
@@ -57,7 +57,7 @@ def integrate_intervals(problem, solution, intervals: list[int], rtol: float = 1
     xs_sym = ca.MX.sym("xs", len(names))
     zs_sym = ca.MX.sym("zs", len(nf.alg_names))
     curv_sym = ca.MX.sym("c")
-    ws_zero = ca.DM.zeros(len(scaling.CONTROLS))
+    ws_zero = ca.DM.zeros(len(variables.CONTROLS))
     dx, g, _, _ = nf.rhs(xs_sym, ws_zero, zs_sym, p, curv_sym)
     loads = ca.Function("loads", [zs_sym, ca.vertcat(xs_sym, curv_sym)], [g[:N_LOAD_RESIDUALS]])
     solve_loads = ca.rootfinder("solve_loads", "newton", loads, {"error_on_fail": True})

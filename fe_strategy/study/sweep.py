@@ -1,7 +1,7 @@
 """Sweeps: one lap solve per value of one case field or car parameter, solved by the study runner.
 
     sweep = build_sweep("studies/energy_sweep.toml", "energy", values=[1.2, 1.3, 1.4])
-    run = run_sweep(sweep)                  # results/energy_sweep.h5, and its /fits/energy curve
+    run = run_sweep(sweep)                  # results/energy_sweep.h5 (fit_sweep adds /fits/energy)
 
 * ``energy`` sweeps ``energy_cap_kwh``, ``thermal`` sweeps ``delta_t_cap_k``, ``param`` any case field
   (``soc0``, ``t_ambient_c``, ``t_batt0_c``, ``resistance_scale``, ...) or car parameter by dotted name
@@ -13,7 +13,7 @@
   resumed run work on it.  Caps are solved from the least constrained down (highest cap first, an
   uncapped point before any cap), each warm-started from its solved neighbour.
 * An energy sweep ends with the quartic fit of eq. 54a, stored atomically under ``/fits/energy``
-  (fe_strategy.analysis.fit_store).
+  (fe_strategy.strategy.curve_store).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from fe_strategy.errors import UserError
-from fe_strategy.spec import (
+from fe_strategy.errors import OptionError, UserError
+from fe_strategy.study.spec import (
     CASE_FIELDS,
     CaseFields,
     ResolvedStudy,
@@ -323,9 +323,9 @@ def _car_sweep(spec, path, parameter, numbers, base_id, base, mesh_intervals, op
 @dataclass
 class SweepRun:
     sweep: Sweep
-    run: Any                                    # fe_strategy.runner.StudyRun
+    run: Any                                    # fe_strategy.study.runner.StudyRun
     summaries: dict[str, Any] = field(default_factory=dict)   # case id -> CaseSummary
-    fit: Any = None                             # fe_strategy.analysis.fit.FitResult (energy sweeps)
+    fit: Any = None                             # fe_strategy.strategy.energy_curve.FitResult (energy sweeps)
     fit_error: str | None = None                # why there is no fit
 
     @property
@@ -339,23 +339,23 @@ class SweepRun:
 
 def run_sweep(sweep: Sweep, out: str | Path | None = None, *, force: bool = False, workers: int | None = None,
               scheduler: str | None = None, reporter=None, problem_factory: Callable[..., Any] | None = None,
-              backend=None, degree: int = 4) -> SweepRun:
-    """Solve the sweep's points that ``out`` does not hold yet, then (energy) fit and store the curve.
+              backend=None) -> SweepRun:
+    """Solve the sweep's points that ``out`` does not hold yet (the energy curve is fitted on top of it:
+    ``fe_strategy.strategy.curve_store.fit_sweep``).
 
     ``workers``: chains run at once (default 1; with ``scheduler``, the cluster's worker threads).
     """
-    from fe_strategy.analysis import fit_store
-    from fe_strategy.parallel import DaskBackend
-    from fe_strategy.runner import run_study
+    from fe_strategy.study.parallel import DaskBackend
+    from fe_strategy.study.runner import run_study
 
     study = sweep.study
     out = Path(out) if out is not None else default_sweep_output(study, sweep.kind, sweep.parameter,
                                                                  study.mesh_intervals_override)
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise UserError(f"--workers: {workers!r} is not allowed; give a whole number >= 1")
+        raise OptionError("workers", f"{{option}}: {workers!r} is not allowed; give a whole number >= 1")
     owned = None
     if scheduler is not None and backend is None:
-        from fe_strategy import results
+        from fe_strategy.study import store as results
 
         results.check_results_file(out, must_exist=False)  # a foreign file: stop before connecting
         backend = owned = DaskBackend(scheduler)
@@ -367,12 +367,5 @@ def run_sweep(sweep: Sweep, out: str | Path | None = None, *, force: bool = Fals
     finally:
         if owned is not None:
             owned.close()
-    result = SweepRun(sweep, run, {s.case_id: s for s in run.summaries})
-    if sweep.kind == "energy":
-        try:
-            result.fit = fit_store.fit_file(run.path, degree=degree, case_ids=sweep.case_ids)
-            fit_store.store_fit(run.path, result.fit)
-        except UserError as exc:
-            result.fit_error = str(exc)
-    return result
+    return SweepRun(sweep, run, {s.case_id: s for s in run.summaries})
 

@@ -5,7 +5,7 @@ Layout (docs/study-runner.md has the full schema)::
     /                       attrs: format, format_version, package_version, study_name
     /cases/<case_id>        attrs: spec_json, spec_hash, problem_hash, status, message, lap_time_s, ...
     /cases/<case_id>/<channel>    one value per node (N, or N x 4 for the wheels), attr units
-    /fits/...               reserved for fe_strategy.analysis.fit (write_fit / read_fit); always preserved
+    /fits/...               reserved for fe_strategy.strategy.energy_curve (write_fit / read_fit); always preserved
 
 Every write builds a new file next to the old one (a copy of everything in it, plus the new case) and
 renames it into place with ``os.replace``: a crash or Ctrl-C at any moment leaves either the old file or
@@ -30,8 +30,9 @@ from typing import Any
 
 import numpy as np
 
-import fe_strategy
 from fe_strategy.errors import UserError
+from fe_strategy.ocp.solution import CHANNELS, RENAMED_CHANNELS, LapSolution, SolveStats
+from fe_strategy.version import __version__
 
 #: Value of the root attribute ``format``: how ``show``/``plot`` recognise one of our files.
 FORMAT = "fe-strategy results"
@@ -63,17 +64,13 @@ TRACK_SAMPLES = 4096
 
 def channel_units(name: str) -> str:
     """Unit of a solution channel (``?`` for a channel the unit tables do not know yet)."""
-    from fe_strategy.ocp.solution import CHANNELS, EXTRA_CHANNELS
-
-    return CHANNELS.get(name) or EXTRA_CHANNELS.get(name) or "?"
+    return CHANNELS.get(name) or "?"
 
 
 def channel_order(names: Iterable[str]) -> list[str]:
-    """CHANNELS order first, then EXTRA_CHANNELS, then anything else alphabetically."""
-    from fe_strategy.ocp.solution import CHANNELS, EXTRA_CHANNELS
-
+    """CHANNELS order first, then anything else alphabetically."""
     names = list(names)
-    known = [n for n in (*CHANNELS, *EXTRA_CHANNELS) if n in names]
+    known = [n for n in CHANNELS if n in names]
     return known + sorted(n for n in names if n not in known)
 
 
@@ -132,7 +129,7 @@ def spec_hash(case, study, track_fp: dict) -> str:
     fields = {k: v for k, v in case.fields.items() if k != "car"}
     return _sha({"case": fields, "track": track_fp, "car": case.car.content_hash(), "mesh": _mesh_dict(study.mesh),
                  "phases": _phase_dicts(case.phases), "model_version": MODEL_VERSION,
-                 "package_version": fe_strategy.__version__})
+                 "package_version": __version__})
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -188,7 +185,7 @@ class CaseSummary:
         return self.status in OK_STATUSES
 
     def case_fields(self) -> dict[str, Any]:
-        from fe_strategy.spec import case_field_names
+        from fe_strategy.study.spec import case_field_names
 
         fields_ = {k: self.spec.get(k) for k in case_field_names() if k != "car"}
         car = self.spec.get("car")
@@ -333,8 +330,6 @@ def stored_hashes(path: str | Path) -> dict[str, tuple[str, str]]:
 def load_solution(path: str | Path, case_id: str):
     """A LapSolution rebuilt from the file (channels, stats, conditions; no NLP vectors): for warm starts
     when a study resumes, for plots, sectors and export."""
-    from fe_strategy.ocp.solution import LapSolution, SolveStats
-
     with open_results(path) as f:
         cases = f[CASES_GROUP]
         if case_id not in cases:
@@ -343,7 +338,8 @@ def load_solution(path: str | Path, case_id: str):
         summ = _summary_from_group(g, case_id)
         if not summ.has_trajectory:
             raise UserError(f"{path}: case {case_id!r} has no trajectory (status {summ.status}: {summ.message})")
-        channels = {name: np.asarray(g[name][()], dtype=float) for name in g if name != WEIGHTS_DATASET}
+        channels = {RENAMED_CHANNELS.get(name, name): np.asarray(g[name][()], dtype=float)
+                    for name in g if name != WEIGHTS_DATASET}
         weights = np.asarray(g[WEIGHTS_DATASET][()], dtype=float) if WEIGHTS_DATASET in g else \
             _weights_fallback(channels["s"])
         try:
@@ -371,7 +367,7 @@ def _weights_fallback(s: np.ndarray) -> np.ndarray:
 def _new_file_attrs(f, study_name: str | None) -> None:
     f.attrs["format"] = FORMAT
     f.attrs["format_version"] = FORMAT_VERSION
-    f.attrs["package_version"] = fe_strategy.__version__
+    f.attrs["package_version"] = __version__
     f.attrs["model_version"] = MODEL_VERSION
     if study_name:
         f.attrs["study_name"] = study_name
@@ -442,10 +438,10 @@ def write_case(path: str | Path, case_id: str, *, spec: dict, spec_hash: str, pr
             "ipopt_status": str(getattr(stats, "ipopt_status", "")),
             "time_in_functions_s": float(getattr(stats, "time_in_functions_s", float("nan"))),
             "time_in_solver_s": float(getattr(stats, "time_in_solver_s", float("nan"))),
-            "stages_json": json.dumps(getattr(stats, "stages", []) or [], default=str),
+            "stages_json": json.dumps([st.to_dict() for st in getattr(stats, "stages", []) or []], default=str),
             "conditions_json": json.dumps(getattr(solution, "conditions", {}) or {}, default=str),
             "warm_start_from": warm_start_from or "",
-            "package_version": fe_strategy.__version__, "model_version": MODEL_VERSION,
+            "package_version": __version__, "model_version": MODEL_VERSION,
             "written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
         for key, value in attrs.items():

@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from fe_strategy.cars import Car
+from fe_strategy.data.cars import Car
 from fe_strategy.model import tyre as tyre_model
 from fe_strategy.model.loads import loads_for_forces
 from fe_strategy.model.powertrain import motor_wheel_speed_limit_rads, motor_wheel_torque_limit_nm

@@ -1,7 +1,7 @@
 """Circuit (track) model: load a circuit by name or path into a smooth, closed ``Track``.
 
-    from fe_strategy.track import load_track
-    track = load_track("marrakesh")          # a shipped circuit (tracks/marrakesh.toml) or a file path
+    from fe_strategy.data.track import load_track
+    track = load_track("marrakesh")          # a shipped circuit (data/circuits/marrakesh.toml) or a path
     track.curvature(s); track.w_left(s); track.w_right(s); track.xy(s); track.heading(s)
 
 See docs/tracks.md for the formats, the smoothing and the shipped circuits.
@@ -14,17 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
-import fe_strategy
+from fe_strategy.data.track.analytic import GENERATORS, clothoid_loop
+from fe_strategy.data.track.io import DATA_SUFFIXES, RawTrace, Sidecar, read_data, read_sidecar
+from fe_strategy.data.track.model import CORNER_CURVATURE_PER_M, GRID_STEP_M, Corner, Track, find_crossing
+from fe_strategy.data.track.smoothing import fit_closed_curve, project_to_curve, resample_by_arc_length
 from fe_strategy.errors import UserError
-from fe_strategy.track.analytic import GENERATORS, clothoid_loop
-from fe_strategy.track.io import DATA_SUFFIXES, RawTrace, Sidecar, read_data, read_sidecar
-from fe_strategy.track.model import CORNER_CURVATURE_PER_M, GRID_STEP_M, Corner, Track, find_crossing
-from fe_strategy.track.smoothing import fit_closed_curve, project_to_curve, resample_by_arc_length
 
 __all__ = ["CORNER_CURVATURE_PER_M", "Corner", "Track", "TRACKS_DIR", "load_track", "shipped_tracks"]
 
-# The shipped circuits live in the repository's top-level tracks/ folder.
-TRACKS_DIR = Path(fe_strategy.__file__).resolve().parents[1] / "tracks"
+# The shipped circuits are package data: they install with the package (wheel included).
+TRACKS_DIR = Path(__file__).resolve().parents[1] / "circuits"
 
 # Points closer than this to the previous kept point are duplicates, m: they carry no shape at
 # the 1 m knot spacing and make the chord-length parameter degenerate.
@@ -44,7 +43,7 @@ _CACHE: dict[tuple, Track] = {}
 
 
 def shipped_tracks() -> list[str]:
-    """Names of the circuits shipped in tracks/ (one sidecar TOML each)."""
+    """Names of the circuits shipped in fe_strategy/data/circuits/ (one sidecar TOML each)."""
     return sorted(p.stem for p in TRACKS_DIR.glob("*.toml"))
 
 

@@ -4,7 +4,7 @@
     store_fit("results/energy_sweep.h5", fitted)        # atomically, next to the cases
     read_stored_fit("results/energy_sweep.h5")          # the curve and its points, or None
 
-The curve's attributes are those of ``fe_strategy.analysis.fit.write_fit`` (coefficients highest power
+The curve's attributes are those of ``fe_strategy.strategy.energy_curve.write_fit`` (coefficients highest power
 first, domain_kwh, unconstrained_lap_s, unconstrained_energy_kwh, rmse_s, n_points, degree); the group
 also holds the points it was fitted on (``case_ids``, ``energy_cap_kwh`` (inf: no cap), ``energy_used_kwh``,
 ``lap_time_s``, ``binding``, ``residual_s``), the binding tolerances and the printed formula, so that
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fe_strategy import results
-from fe_strategy.analysis.fit import (
+from fe_strategy.errors import UserError
+from fe_strategy.strategy.energy_curve import (
     DEFAULT_BINDING_TOL_KWH,
     DEFAULT_BINDING_TOL_REL,
     FIT_GROUP,
@@ -31,7 +31,7 @@ from fe_strategy.analysis.fit import (
     read_fit,
     write_fit,
 )
-from fe_strategy.errors import UserError
+from fe_strategy.study import store as results
 
 __all__ = ["FileFit", "fit_file", "has_fit", "read_stored_fit", "store_fit"]
 
@@ -162,3 +162,16 @@ def read_stored_fit(path: str | Path) -> FileFit | None:
         tol_kwh = float(attrs.get("binding_tol_kwh", DEFAULT_BINDING_TOL_KWH))
         tol_rel = float(attrs.get("binding_tol_rel", DEFAULT_BINDING_TOL_REL))
     return FileFit(curve, points, ids, [], tol_kwh, tol_rel)
+
+
+def fit_sweep(result, degree: int = 4):
+    """Fit and store the energy curve of an energy sweep's run (``study.sweep.SweepRun``) in its file:
+    sets ``result.fit`` or, when the points cannot carry a fit, ``result.fit_error``; returns ``result``."""
+    if result.sweep.kind != "energy":
+        return result
+    try:
+        result.fit = fit_file(result.path, degree=degree, case_ids=result.sweep.case_ids)
+        store_fit(result.path, result.fit)
+    except UserError as exc:
+        result.fit, result.fit_error = None, str(exc)
+    return result

@@ -20,6 +20,7 @@ grid and turns every case into ``LapConditions``.  The format is documented in d
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import re
 import tomllib
@@ -27,16 +28,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
 
-from fe_strategy.errors import UserError
+from fe_strategy.data.cars import Car, load_car
+from fe_strategy.data.track import Track, load_track
+from fe_strategy.errors import OptionError, SpecError, UserError
+from fe_strategy.ocp.conditions import (
+    CONDITION_FIELDS,
+    CONDITION_INFO,
+    POWER_MODES,
+    ConditionInfo,
+    LapConditions,
+    Phase,
+)
+from fe_strategy.ocp.mesh import Mesh
 
 __all__ = [
     "CASE_FIELDS", "POWER_MODES", "CaseFields", "CaseSpec", "MeshSpec", "PhaseSpec", "ResolvedCase",
     "ResolvedStudy", "StudySpec", "expand_cases", "load_study", "parse_study", "resolve_study",
 ]
 
-POWER_MODES = ("race", "attack", "qualifying")
 # Case ids become HDF5 group names and file-name parts: no slashes, no spaces.
 CASE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+\-]{0,63}$")
 STUDY_NAME_RE = CASE_ID_RE
@@ -63,48 +74,45 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
 
 
-class CaseFields(_Strict):
-    """The fields a case (or [defaults], or a [grid] entry) may set; None: not given here."""
+def _case_field(name: str, info: ConditionInfo, annotation: Any) -> tuple[Any, Any]:
+    """The pydantic field of one condition, from its declaration in LapConditions."""
+    limits: dict[str, float] = {}
+    if info.low is not None:
+        limits["gt" if info.low_open else "ge"] = info.low
+    if info.high is not None:
+        limits["le"] = info.high
+    return (annotation | None, _f(info.doc, info.allowed, **limits))
 
-    power_mode: Literal["race", "attack", "qualifying"] | None = _f(
-        "RESS power limit from the car's power modes", "race, attack or qualifying")
-    power_limit_kw: float | None = _f("RESS power limit, kW (instead of power_mode)", "a number in (0, 1000] kW",
-                                      gt=0, le=1000)
-    energy_cap_kwh: float | None = _f("net RESS energy allowed over the lap, kWh", "a number in (0, 100] kWh or "
-                                      "\"none\"", gt=0, le=100)
-    delta_t_cap_k: float | None = _f("battery temperature rise allowed over the lap, K",
-                                     "a number in (0, 100] K or \"none\"", gt=0, le=100)
-    soc0: float | None = _f("state of charge at the start of the lap", "a number in [0, 1]", ge=0, le=1)
-    t_batt0_c: float | None = _f("battery temperature at the start of the lap, degC (default: t_ambient_c)",
-                                 "a number in [-20, 80] degC", ge=TEMPERATURE_RANGE_C[0], le=TEMPERATURE_RANGE_C[1])
-    t_ambient_c: float | None = _f("ambient air temperature, degC", "a number in [-20, 80] degC",
-                                   ge=TEMPERATURE_RANGE_C[0], le=TEMPERATURE_RANGE_C[1])
-    resistance_scale: float | None = _f("multiplier on the battery resistance R(SOC) (sec. 4.3.3)",
-                                        "a number in (0, 5]", gt=0, le=5)
-    cooling_scale: float | None = _f("multiplier on the battery cooling h A (default: the car's)",
-                                     "a number in (0, 100] or \"none\" (the car's)", gt=0, le=100)
-    lap_time_max_s: float | None = _f("lap time the solution must not exceed, s", "a number in (0, 3600] s or "
-                                      "\"none\"", gt=0, le=3600)
-    car: str | None = _f("shipped car name or car file for this case (default: the study's car)",
-                         "a shipped car name or a path to a car .toml file", min_length=1)
 
-    @field_validator("energy_cap_kwh", "delta_t_cap_k", "cooling_scale", "lap_time_max_s", mode="before")
-    @classmethod
-    def _allow_none_word(cls, value: Any) -> Any:
-        return _none_word(value)
+_CONDITION_TYPES = {f.name: f.type for f in dataclasses.fields(LapConditions)}
+_CASE_FIELD_DEFS: dict[str, Any] = {
+    "power_mode": (Literal["race", "attack", "qualifying"] | None,
+                   _f(CONDITION_INFO["power_mode"].doc, CONDITION_INFO["power_mode"].allowed)),
+    **{name: _case_field(name, CONDITION_INFO[name], float) for name in CONDITION_FIELDS},
+    "car": (str | None, _f("shipped car name or car file for this case (default: the study's car)",
+                           "a shipped car name or a path to a car .toml file", min_length=1)),
+}
+_NONE_WORD_FIELDS = tuple(n for n, i in CONDITION_INFO.items() if i.none_word)
 
+
+def _allow_none_word(cls, value: Any) -> Any:
+    return _none_word(value)
+
+
+#: The fields a case (or [defaults], or a [grid] entry) may set; None: not given here.  Derived from
+#: LapConditions (the one declaration of the conditions) plus the case's car.
+CaseFields = create_model(
+    "CaseFields", __base__=_Strict, __doc__="The fields a case (or [defaults], or a [grid] entry) may set.",
+    __validators__={"allow_none_word": field_validator(*_NONE_WORD_FIELDS, mode="before")(_allow_none_word)},
+    **_CASE_FIELD_DEFS)
 
 CASE_FIELDS: tuple[str, ...] = tuple(CaseFields.model_fields)
-# Case fields of LapConditions, in the order stored and printed.
-CONDITION_FIELDS = ("power_limit_kw", "energy_cap_kwh", "delta_t_cap_k", "soc0", "t_batt0_c", "t_ambient_c",
-                    "resistance_scale", "cooling_scale", "lap_time_max_s")
-# Defaults of the fields a case need not give (t_batt0_c: the ambient; cooling_scale: the car's).
-CASE_DEFAULTS: dict[str, Any] = {"power_mode": "race", "energy_cap_kwh": None, "delta_t_cap_k": None, "soc0": 1.0,
-                                 "t_ambient_c": 25.0, "resistance_scale": 1.0, "lap_time_max_s": None}
+# Defaults of the fields a case need not give, from LapConditions (t_batt0_c: the ambient; cooling_scale:
+# the car's; power_mode: race unless power_limit_kw is given).
+CASE_DEFAULTS: dict[str, Any] = {"power_mode": "race", **{f.name: f.default for f in dataclasses.fields(LapConditions)
+                                                          if f.name not in ("power_mode", "power_limit_kw")}}
 # Readable prefixes of generated (grid) case ids: e1.4, soc0.5_e1.6, qualifying_ta35.
-GRID_ID_PREFIX = {"power_mode": "", "power_limit_kw": "p", "energy_cap_kwh": "e", "delta_t_cap_k": "dt",
-                  "soc0": "soc", "t_batt0_c": "tb", "t_ambient_c": "ta", "resistance_scale": "r",
-                  "cooling_scale": "cool", "lap_time_max_s": "tmax", "car": ""}
+GRID_ID_PREFIX = {**{n: i.grid_prefix for n, i in CONDITION_INFO.items()}, "car": ""}
 
 
 class CaseSpec(CaseFields):
@@ -226,16 +234,16 @@ def _validation_error(path: Path | str, exc: ValidationError, model: type[BaseMo
     sub_model, name = _model_at(model, loc)
     if err["type"] == "extra_forbidden":
         known = ", ".join(k for k in sub_model.model_fields)
-        return UserError(f"{path}: {where}: unknown key; allowed keys here: {known}")
+        return SpecError(f"{path}: {where}: unknown key; allowed keys here: {known}")
     if err["type"] == "missing":
         allowed = _allowed(sub_model, name)
-        return UserError(f"{path}: {where}: required but missing" + (f"; give {allowed}" if allowed else ""))
+        return SpecError(f"{path}: {where}: required but missing" + (f"; give {allowed}" if allowed else ""))
     msg = str(err["msg"]).removeprefix("Value error, ")
     msg = msg[:1].lower() + msg[1:]
     value = err.get("input")
     shown = f" = {value!r}" if not isinstance(value, dict | list) else ""
     allowed = _allowed(sub_model, name)
-    return UserError(f"{path}: {where}{shown}: {msg}" + (f"; allowed: {allowed}" if allowed else ""))
+    return SpecError(f"{path}: {where}{shown}: {msg}" + (f"; allowed: {allowed}" if allowed else ""))
 
 
 def load_study(path: str | Path, require_cases: bool = True) -> StudySpec:
@@ -244,17 +252,17 @@ def load_study(path: str | Path, require_cases: bool = True) -> StudySpec:
     ``require_cases=False``: a study of [defaults] alone is fine (a sweep makes the cases)."""
     path = Path(path)
     if not path.exists():
-        raise UserError(f"{path}: study file not found")
+        raise SpecError(f"{path}: study file not found")
     if path.is_dir():
-        raise UserError(f"{path}: is a directory; give a study .toml file")
+        raise SpecError(f"{path}: is a directory; give a study .toml file")
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+        raise SpecError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: not valid TOML ({exc})") from None
+        raise SpecError(f"{path}: not valid TOML ({exc})") from None
     return parse_study(data, path, require_cases)
 
 
@@ -281,19 +289,19 @@ def parse_study(data: dict, path: str | Path = "<study>", require_cases: bool = 
     for i, ph in enumerate(spec.phases):
         where = f"{path}: phases[{i}]" + (f" ({ph.name!r})" if ph.name else "")
         if ph.s_end_m <= ph.s_start_m:
-            raise UserError(f"{where}: s_end_m = {ph.s_end_m:g} is not after s_start_m = {ph.s_start_m:g}; a phase "
+            raise SpecError(f"{where}: s_end_m = {ph.s_end_m:g} is not after s_start_m = {ph.s_start_m:g}; a phase "
                             "needs s_start_m < s_end_m")
         if ph.power_limit_kw is not None and ph.power_mode is not None:
-            raise UserError(f"{where}: power_limit_kw and power_mode both given; give one of them")
+            raise SpecError(f"{where}: power_limit_kw and power_mode both given; give one of them")
         if ph.n_min_m is not None and ph.n_max_m is not None and ph.n_min_m >= ph.n_max_m:
-            raise UserError(f"{where}: n_min_m = {ph.n_min_m:g} is not below n_max_m = {ph.n_max_m:g}")
+            raise SpecError(f"{where}: n_min_m = {ph.n_min_m:g} is not below n_max_m = {ph.n_max_m:g}")
     for table, fields in (("defaults", spec.defaults), *((f"cases[{i}] (id {c.id!r})", c)
                                                           for i, c in enumerate(spec.cases))):
         if fields.power_mode is not None and fields.power_limit_kw is not None:
-            raise UserError(f"{path}: {table}: power_mode and power_limit_kw both given; give one of them "
+            raise SpecError(f"{path}: {table}: power_mode and power_limit_kw both given; give one of them "
                             "(power_limit_kw overrides the car's power modes)")
     if require_cases and not spec.cases and not spec.grid:
-        raise UserError(f"{path}: no cases; give [[cases]] tables and/or a [grid] table")
+        raise SpecError(f"{path}: no cases; give [[cases]] tables and/or a [grid] table")
     expand_cases(spec, path)  # duplicate and invalid generated ids
     return spec
 
@@ -301,16 +309,16 @@ def parse_study(data: dict, path: str | Path = "<study>", require_cases: bool = 
 def _check_grid(spec: StudySpec, path) -> None:
     for key, values in spec.grid.items():
         if key not in CASE_FIELDS:
-            raise UserError(f"{path}: grid.{key}: unknown case field; allowed: {', '.join(CASE_FIELDS)}")
+            raise SpecError(f"{path}: grid.{key}: unknown case field; allowed: {', '.join(CASE_FIELDS)}")
         if not values:
-            raise UserError(f"{path}: grid.{key}: empty list; give one or more values")
+            raise SpecError(f"{path}: grid.{key}: empty list; give one or more values")
         for j, value in enumerate(values):
             try:
                 CaseFields.model_validate({key: value})
             except ValidationError as exc:
                 raise _validation_error(path, exc, CaseFields, f"grid.{key}[{j}]", loc_start=1) from None
     if "power_mode" in spec.grid and "power_limit_kw" in spec.grid:
-        raise UserError(f"{path}: grid: power_mode and power_limit_kw both given; give one of them")
+        raise SpecError(f"{path}: grid: power_mode and power_limit_kw both given; give one of them")
 
 
 def _grid_value_text(key: str, value: Any) -> str:
@@ -354,14 +362,14 @@ def expand_cases(spec: StudySpec, path: str | Path = "<study>") -> list[tuple[st
             combo = dict(zip(keys, values, strict=True))
             case_id = grid_case_id(combo)
             if not CASE_ID_RE.match(case_id):
-                raise UserError(f"{path}: grid: generated case id {case_id!r} is not a valid id (1-64 letters, "
+                raise SpecError(f"{path}: grid: generated case id {case_id!r} is not a valid id (1-64 letters, "
                                 "digits, '_', '.', '+', '-'); use fewer grid fields or [[cases]] with ids")
             own = CaseFields.model_validate(combo).model_dump(exclude_unset=True)
             out.append((case_id, _merge(defaults, own)))
     seen: dict[str, int] = {}
     for i, (case_id, _) in enumerate(out):
         if case_id in seen:
-            raise UserError(f"{path}: case id {case_id!r} appears twice (cases {seen[case_id] + 1} and {i + 1}, "
+            raise SpecError(f"{path}: case id {case_id!r} appears twice (cases {seen[case_id] + 1} and {i + 1}, "
                             "counting grid cases after [[cases]]); case ids must be unique")
         seen[case_id] = i
     return out
@@ -378,10 +386,10 @@ class ResolvedCase:
     case_id: str
     index: int
     fields: dict[str, Any]          # every case field, resolved (power_limit_kw, t_batt0_c, cooling_scale, car)
-    conditions: Any                 # fe_strategy.ocp.problem.LapConditions
-    car: Any                        # fe_strategy.cars.Car (overrides applied)
+    conditions: LapConditions       # resolved with the case's car
+    car: Car                        # overrides applied
     car_ref: str                    # what the car was loaded from (name or resolved path)
-    phases: tuple = ()              # fe_strategy.ocp.problem.Phase, power modes resolved with this car
+    phases: tuple[Phase, ...] = ()  # power modes resolved with this car
     car_overrides: dict | None = None   # this case's car overrides when not the study's (sweeps of car.*)
 
 
@@ -389,9 +397,9 @@ class ResolvedCase:
 class ResolvedStudy:
     spec: StudySpec
     path: Path | None
-    track: Any                      # fe_strategy.track.Track
+    track: Track
     track_ref: str                  # shipped name or resolved path
-    mesh: Any                       # fe_strategy.ocp.mesh.Mesh
+    mesh: Mesh
     cases: list[ResolvedCase] = field(default_factory=list)
     mesh_intervals_override: int | None = None   # --mesh-intervals, if given
 
@@ -418,34 +426,28 @@ def _ref(value: str, base: Path | None) -> str:
 
 
 def _load_car(ref: str, overrides: dict[str, float], path, where: str):
-    from fe_strategy.cars import load_car
-
     try:
         car = load_car(ref)
     except UserError as exc:
-        raise UserError(f"{path}: {where}: {exc}") from None
+        raise SpecError(f"{path}: {where}: {exc}") from None
     if overrides:
         for name in overrides:
             try:
                 car.value(name)
             except KeyError as exc:
                 problem = exc.args[0] if exc.args and exc.args[0] != name else "unknown car parameter"
-                raise UserError(f"{path}: car_overrides.{name}: {problem}; allowed: a parameter name of `fe-strategy "
+                raise SpecError(f"{path}: car_overrides.{name}: {problem}; allowed: a parameter name of `fe-strategy "
                                 "car info` (e.g. mass_kg, or tyre_rear.mu_x_max1 where a name is in two tables)"
                                 ) from None
         try:
             car = car.with_overrides(overrides, source=f"study {path} [car_overrides]")
         except UserError as exc:
-            raise UserError(f"{path}: car_overrides: {exc}") from None
+            raise SpecError(f"{path}: car_overrides: {exc}") from None
     return car
 
 
 def resolve_study(spec: StudySpec, path: str | Path | None = None, mesh_intervals: int | None = None) -> ResolvedStudy:
     """Load the track and car(s), build the mesh, expand the cases into LapConditions."""
-    from fe_strategy.ocp.mesh import Mesh
-    from fe_strategy.ocp.problem import LapConditions, Phase
-    from fe_strategy.track import load_track
-
     path = Path(path) if path is not None else None
     shown = path if path is not None else "<study>"
     base = path.parent if path is not None else None
@@ -453,19 +455,20 @@ def resolve_study(spec: StudySpec, path: str | Path | None = None, mesh_interval
     try:
         track = load_track(track_ref)
     except UserError as exc:
-        raise UserError(f"{shown}: track: {exc}") from None
+        raise SpecError(f"{shown}: track: {exc}") from None
 
     mesh_kw = spec.mesh.model_dump(exclude_none=True)
     if mesh_intervals is not None:
         if isinstance(mesh_intervals, bool) or not isinstance(mesh_intervals, int) or not 8 <= mesh_intervals <= 20000:
-            raise UserError(f"--mesh-intervals: {mesh_intervals!r} is not allowed; give a whole number in [8, 20000]")
+            raise OptionError("mesh_intervals",
+                              f"{{option}}: {mesh_intervals!r} is not allowed; give a whole number in [8, 20000]")
         mesh_kw["intervals"] = mesh_intervals
     mesh = Mesh(**mesh_kw)  # omitted fields: the OCP's own defaults
 
     length = float(track.length_m)
     for i, ph in enumerate(spec.phases):
         if ph.s_end_m > length + 1e-6:
-            raise UserError(f"{shown}: phases[{i}].s_end_m = {ph.s_end_m:g}: beyond the lap; allowed: at most the "
+            raise SpecError(f"{shown}: phases[{i}].s_end_m = {ph.s_end_m:g}: beyond the lap; allowed: at most the "
                             f"lap length {length:.1f} m of {track.name}")
 
     cars: dict[str, tuple[Any, str]] = {}
@@ -481,22 +484,8 @@ def resolve_study(spec: StudySpec, path: str | Path | None = None, mesh_interval
     for index, (case_id, given) in enumerate(expand_cases(spec, shown)):
         where = f"case {case_id!r}"
         car, car_ref = car_for(given.get("car") or spec.car, f"{where}: car")
-        fields_: dict[str, Any] = {**CASE_DEFAULTS, **given}
-        if "power_limit_kw" in given:
-            fields_["power_mode"] = None
-        else:
-            fields_["power_limit_kw"] = car.power_limit_kw(fields_["power_mode"])
-        if fields_.get("t_batt0_c") is None:
-            fields_["t_batt0_c"] = fields_["t_ambient_c"]  # battery starts at the ambient unless told
-        if fields_.get("cooling_scale") is None:
-            fields_["cooling_scale"] = float(car.cooling.cooling_scale)
-        fields_["car"] = car.name
-        ordered = {"power_mode": fields_["power_mode"], **{k: fields_[k] for k in CONDITION_FIELDS},
-                   "car": fields_["car"]}
-        for k in CONDITION_FIELDS:
-            if isinstance(ordered[k], int) and not isinstance(ordered[k], bool):
-                ordered[k] = float(ordered[k])
-        conditions = LapConditions(**{k: ordered[k] for k in CONDITION_FIELDS})
+        conditions = LapConditions(**{k: v for k, v in given.items() if k != "car"}).resolve(car)
+        ordered = {**conditions.case_fields(), "car": car.name}
         phases = []
         for i, ph in enumerate(spec.phases):
             limit = ph.power_limit_kw

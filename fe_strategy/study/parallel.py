@@ -25,7 +25,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from fe_strategy.errors import UserError
+from fe_strategy.errors import OptionError
 
 __all__ = ["Backend", "DaskBackend", "ProcessBackend", "SerialBackend", "WorkerLost", "make_backend"]
 
@@ -157,7 +157,7 @@ def check_scheduler_address(address: str) -> str:
     rest = text[len(scheme):] if scheme else ""
     host, _, port = rest.rpartition(":")
     if scheme is None or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise UserError(f"--scheduler {address!r}: not a Dask scheduler address; give tcp://HOST:PORT "
+        raise OptionError("scheduler", f"{{option}} {address!r}: not a Dask scheduler address; give tcp://HOST:PORT "
                         "(e.g. tcp://10.0.0.5:8786, as printed by `dask scheduler`)")
     return text
 
@@ -194,17 +194,17 @@ class DaskBackend(Backend):
             try:
                 from distributed import Client
             except ImportError:
-                raise UserError("--scheduler needs Dask: install the cluster extra (pip install "
+                raise OptionError("scheduler", "{option} needs Dask: install the cluster extra (pip install "
                                 "'fe-strategy[cluster]', or `make test`)") from None
             try:
                 self._client = Client(self.address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
             except (OSError, TimeoutError) as exc:
-                raise UserError(f"--scheduler {self.address}: cannot connect to a Dask scheduler there "
+                raise OptionError("scheduler", f"{{option}} {self.address}: cannot connect to a Dask scheduler there "
                                 f"({' '.join(str(exc).split()) or type(exc).__name__}); start one with "
                                 "`dask scheduler` and workers with `dask worker ADDRESS`") from None
         threads = sum(self._client.nthreads().values())
         if threads < 1:
-            raise UserError(f"--scheduler {self.address}: the cluster has no workers; start some with "
+            raise OptionError("scheduler", f"{{option}} {self.address}: the cluster has no workers; start some with "
                             f"`dask worker {self.address}`")
         self.workers = threads
         return self._client

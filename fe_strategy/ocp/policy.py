@@ -1,0 +1,196 @@
+"""How a lap is solved: the presolve, the cold homotopy, the warm start and their fallbacks.
+
+- Presolve: bounds that need no solve prove some conditions infeasible (``provably_infeasible``).
+- Cold: the same car with quasi-static wheels from a quasi-steady guess, then the 7-DOF car from that
+  solution with wheel spins rebuilt from its slips (a simpler model only as a start, never the answer).
+- Warm: a primal-dual start from a solution of the same mesh at the warm overlap weight; a lap that
+  overlaps the pedals is re-solved from itself at the full weight; a solution of another mesh is a
+  primal start.  A warm start that fails falls back to the cold homotopy.
+- Every converged lap that still overlaps the pedals is re-solved at ten times the weight, and
+  reported failed if the overlap remains (eq. 32-33 forbid it).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+
+import numpy as np
+
+from fe_strategy.model.powertrain import motor_wheel_speed_limit_rads
+from fe_strategy.ocp import variables
+from fe_strategy.ocp.conditions import KWH_J, LapConditions
+from fe_strategy.ocp.guess import quasi_static_guess
+from fe_strategy.ocp.ipopt import USER_STOP, converged, status_of
+from fe_strategy.ocp.solution import LapSolution, SolveStage, SolveStats, Stage
+from fe_strategy.ocp.solution_builder import build_solution, node_outputs
+from fe_strategy.ocp.transcription import OVERLAP_PENALTY, Transcription
+
+# The top speed bound of the presolve allows this much wheel slip over the motor's speed limit.
+TOP_SPEED_SLIP = 1.2
+
+
+def solve(problem, conditions: LapConditions, warm_start: LapSolution | None = None, *,
+          cold_fallback: bool = True) -> LapSolution:
+    """Solve the lap for ``conditions`` (resolved); see the module docstring for the policy."""
+    stages: list[SolveStage] = []
+    t_start = time.perf_counter()
+    reason = provably_infeasible(problem, conditions)
+    if reason is not None:
+        return _no_result(problem, conditions, "infeasible", "Not_Solved", reason, stages, t_start)
+    result = None
+    if warm_start is not None and warm_start.stats.ok and _same_power_limit(warm_start, conditions):
+        result = _warm(problem, conditions, warm_start, stages)
+    if result is None and not cold_fallback:
+        message = ("the warm start was declined (another power limit)" if not stages else
+                   f"the warm start ended with {stages[-1].ipopt_status}"
+                   + (f" ({stages[-1].rejected})" if stages[-1].rejected else ""))
+        return _no_result(problem, conditions, "failed", stages[-1].ipopt_status if stages else "Not_Solved",
+                          message, stages, t_start)
+    if result is None:
+        result = _cold(problem, conditions, stages)
+    tr, xopt, duals = result
+    if tr.variant == "full" and converged(stages[-1].ipopt_status) and not tr.overlap_free(xopt):
+        # A local optimum that overlaps the pedals: re-solve from it with a ten times larger penalty.
+        tr = problem.transcription("full")
+        xopt, record, duals = tr.run(conditions, xopt, Stage.OVERLAP_PENALTY, warm=False,
+                                     overlap_penalty=10.0 * OVERLAP_PENALTY)
+        stages.append(record)
+    final = stages[-1]
+    status, message = status_of(final.ipopt_status)
+    if status in ("optimal", "acceptable") and tr.variant == "full" and not tr.overlap_free(xopt):
+        status, message = "failed", ("IPOPT converged to a local optimum with pedal overlap (drive and brake "
+                                     "torque together), which eq. 32-33 forbid")
+    stats = _stats(status, final.ipopt_status, message, stages, t_start, tr)
+    return build_solution(problem, tr, xopt, duals, conditions, stats)
+
+
+def _stats(status: str, ipopt_status: str, message: str, stages: list[SolveStage], t_start: float,
+           tr: Transcription | None = None) -> SolveStats:
+    """Solve statistics summed over the stages run since ``t_start`` (sizes from ``tr``, 0 without an NLP)."""
+    return SolveStats(status=status, ipopt_status=ipopt_status, message=message,
+                      iterations=sum(st.iterations for st in stages), solve_time_s=time.perf_counter() - t_start,
+                      time_in_functions_s=sum(st.functions_s for st in stages),
+                      time_in_solver_s=sum(st.solver_s for st in stages),
+                      n_variables=tr.n_x if tr is not None else 0, n_constraints=tr.n_g if tr is not None else 0,
+                      stages=stages)
+
+
+def _final(record: SolveStage) -> bool:
+    """A stage to return as it is: converged, or interrupted by the user (no fallback then)."""
+    return record.ipopt_status == USER_STOP or converged(record.ipopt_status)
+
+
+def _no_result(problem, conditions: LapConditions, status: str, ipopt_status: str, message: str,
+               stages: list[SolveStage], t_start: float) -> LapSolution:
+    """A solve that ends without a trajectory (presolve infeasible, or a declined or failed warm start
+    without the cold fallback): its statistics and no channels."""
+    return LapSolution(stats=_stats(status, ipopt_status, message, stages, t_start), channels={},
+                       conditions=asdict(conditions), quadrature_weights_m=problem.grid.quadrature_weights_m)
+
+
+def provably_infeasible(problem, cond: LapConditions) -> str | None:
+    """Why ``cond`` cannot be met, when bounds that need no solve prove it; None otherwise.
+
+    IPOPT wanders for thousands of iterations on a grossly infeasible lap before it gives up, so two
+    certain bounds are checked first.  Both use a lower bound on the car's path length,
+    ds_path >= (1 - w |C|) ds with w the larger half-width (the car cannot cut a corner by more).
+    - Energy: on a closed lap the kinetic energy returns to its start, so the net RESS energy is at
+      least the rolling-resistance and drag work at the lowest speed the problem allows.
+    - Time: no lap is shorter than the path length over the top speed the motor speed limit allows
+      (with 20 % wheel slip), or over a phase's speed cap in that phase.
+    """
+    car = problem.car
+    body, aero = car.body, car.aero
+    w = np.maximum(problem.w_left_nodes, problem.w_right_nodes)
+    stretch = np.clip(1.0 - w * np.abs(problem.curvature_nodes), 0.0, None)
+    path_m = problem.grid.quadrature_weights_m * stretch[1:]
+    if cond.energy_cap_kwh is not None:
+        speed = variables.MIN_SPEED_MS
+        force_n = (aero.rolling_resistance_coeff * body.mass_kg * body.gravity_ms2
+                   + 0.5 * aero.drag_coefficient * aero.air_density_kgm3 * aero.frontal_area_m2 * speed**2)
+        e_min_kwh = float(np.sum(path_m) * force_n / KWH_J)
+        if cond.energy_cap_kwh < e_min_kwh:
+            return (f"the energy cap {cond.energy_cap_kwh:g} kWh is below the rolling-resistance and drag work "
+                    f"of a lap at the lowest allowed speed ({speed:g} m/s): {e_min_kwh:.4f} kWh")
+    if cond.lap_time_max_s is not None:
+        dl = car.driveline
+        v_top = TOP_SPEED_SLIP * car.wheels.wheel_radius_m * motor_wheel_speed_limit_rads(
+            dl.gear_ratio_rear, dl.motor_rear_max_speed_rpm)
+        v_max = np.minimum(np.full(len(problem.s_nodes) - 1, v_top), problem.speed_cap_nodes_ms()[1:])
+        t_min = float(np.sum(path_m / v_max))
+        if cond.lap_time_max_s < t_min:
+            return (f"the lap-time requirement {cond.lap_time_max_s:g} s is below the shortest possible lap "
+                    f"{t_min:.2f} s (path length over the top speed and the speed caps)")
+    return None
+
+
+def _same_power_limit(sol: LapSolution, conditions: LapConditions) -> bool:
+    """A warm start pays only when the RESS power limit is the same: the power-limited arcs of every
+    straight change with it (decisions.md, "Warm starts across power limits")."""
+    before = sol.conditions.get("power_limit_kw") if isinstance(sol.conditions, dict) else None
+    return before is None or abs(float(before) - conditions.power_limit_kw) < 1e-9
+
+
+def _warm(problem, conditions: LapConditions, sol: LapSolution, stages: list[SolveStage]):
+    same_mesh = (sol.primal is not None and sol.duals is not None
+                 and np.array_equal(sol.channels["s"], problem.s_nodes))
+    if same_mesh:
+        tr = problem.transcription("full", "warm")
+        if len(sol.primal) == tr.n_x:
+            x0, duals0 = sol.primal, sol.duals
+            # The low warm weight first; if its lap overlaps the pedals, once more from that lap at the
+            # full weight (the weight, not the start, may be what let the pedals overlap).
+            weights = dict.fromkeys((problem.options.warm_overlap_penalty, OVERLAP_PENALTY))
+            for weight, stage in zip(weights, (Stage.WARM, Stage.WARM_PENALTY), strict=False):
+                xopt, record, duals = tr.run(conditions, x0, stage, warm=True, duals=duals0, overlap_penalty=weight)
+                stages.append(record)
+                if record.ipopt_status == USER_STOP:
+                    return tr, xopt, duals
+                if not _final(record):
+                    return None     # the primal-dual start failed: the cold homotopy
+                if tr.overlap_free(xopt):
+                    return tr, xopt, duals
+                record.rejected = "pedal overlap"
+                x0, duals0 = xopt, duals
+            # A local optimum with pedal overlap at the full weight too (seen after large condition
+            # steps): the cold homotopy finds the physical lap.
+            return None
+    # Another mesh: a primal start from the interpolated solution.
+    tr = problem.transcription("full", "cold")
+    xopt, record, duals = tr.run(conditions, _guess_from_solution(problem, tr, sol), Stage.PRIMAL, warm=False)
+    stages.append(record)
+    return (tr, xopt, duals) if _final(record) else None
+
+
+def _cold(problem, conditions: LapConditions, stages: list[SolveStage]):
+    """Homotopy: quasi-static wheels from the quasi-steady guess, then the 7-DOF car."""
+    qs = problem.transcription("quasi_static")
+    guess = quasi_static_guess(problem.track, problem.car, problem.s_nodes, conditions.power_limit_kw)
+    x_qs, record, duals_qs = qs.run(conditions, qs.pack(guess), Stage.QUASI_STATIC, warm=False)
+    stages.append(record)
+    if record.ipopt_status == USER_STOP or status_of(record.ipopt_status)[0] == "infeasible":
+        return qs, x_qs, duals_qs    # Ctrl-C or a lap that cannot be driven: stop here
+    full = problem.transcription("full")
+    full_guess = _full_from_quasi_static(problem, qs, qs.unpack(x_qs), conditions)
+    xopt, record, duals = full.run(conditions, full.pack(full_guess), Stage.FULL, warm=False)
+    stages.append(record)
+    return full, xopt, duals
+
+
+def _full_from_quasi_static(problem, qs: Transcription, values: dict, conditions: LapConditions) -> dict:
+    """Wheel speeds rebuilt from the quasi-static slips: R omega = (1 + kappa) v_wheel."""
+    omega = node_outputs(problem, qs, values, conditions)["omega"]
+    guess = dict(values)
+    for i in range(4):
+        guess[f"omega{i + 1}"] = omega[i]
+    return guess
+
+
+def _guess_from_solution(problem, tr: Transcription, sol: LapSolution) -> np.ndarray:
+    """A primal start from a solution's channels, interpolated onto this problem's nodes."""
+    nf = tr.node_functions
+    wanted = (*nf.state_names, *variables.CONTROLS, *nf.alg_names)
+    values = variables.from_channels(sol.channels, wanted)
+    s = sol.channels["s"]
+    return tr.pack({k: np.interp(problem.s_nodes, s, v) for k, v in values.items()})

@@ -1,0 +1,308 @@
+"""Chains of warm-started solves and the boundary polish, as jobs a backend runs in any process.
+
+A chain solves its cases in turn, each warm-started from the nearest case solved before it (of the same
+problem); the chains, and so every warm start, depend on the cases alone, never on how many workers
+run them.  A polish job re-solves the cases beside a chain boundary warm from the other chain.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+from fe_strategy.ocp.problem import LapProblem
+from fe_strategy.study.warm_start import POWER_MISMATCH, case_distance, nearest_case, realised_fields
+
+# Cases per chain.  A long warm chain drifts into the local optimum it started in (measured at Marrakesh:
+# a chain from 2.1 kWh down to 1.2 kWh ended 0.8 % slower at 1.2 kWh than a chain started cold at 1.6 kWh),
+# and a fixed length keeps the chains, hence the results, independent of the number of workers.  Five
+# makes a 10-point sweep two chains: both cores busy, one extra cold start.
+CHAIN_CASES = 5
+# A boundary re-solve replaces a stored case when its lap is faster by more than this fraction (about
+# 7 ms on a 74 s lap: above the solver's tolerance, below the 0.05 % that local optima differ by).
+POLISH_REL_TOL = 1e-4
+
+
+def default_problem_factory():
+    return LapProblem
+
+
+
+
+@dataclass
+class CaseTask:
+    case_id: str
+    index: int
+    fields: dict
+    conditions: Any                 # LapConditions
+    problem_hash: str
+
+
+@dataclass
+class ProblemSpec:
+    """What a worker needs to build one LapProblem."""
+
+    track: Any
+    car: Any
+    mesh: Any
+    phases: tuple
+
+
+@dataclass
+class Seed:
+    """A solution already in the results file, usable as a warm start."""
+
+    case_id: str
+    problem_hash: str
+    fields: dict
+    solution: Any
+
+
+@dataclass
+class ChainJob:
+    tasks: list[CaseTask]
+    problems: dict[str, ProblemSpec]
+    seeds: list[Seed] = field(default_factory=list)
+    factory: Callable[..., Any] | None = None
+
+
+@dataclass
+class CaseOutcome:
+    case_id: str
+    status: str
+    message: str
+    solution: Any = None            # LapSolution without its NLP vectors, or None if the solve raised
+    warm_start_from: str | None = None
+    wall_s: float = 0.0
+
+
+def _pick(pending: list[CaseTask], solved: list[tuple[str, str, dict]]) -> tuple[CaseTask, str | None]:
+    """The pending task nearest to a solved case of its problem, and that case; else the first, cold."""
+    best: tuple[float, int, CaseTask, str | None] | None = None
+    for pos, task in enumerate(pending):
+        cands = [(cid, f) for cid, ph, f in solved if ph == task.problem_hash]
+        parent = nearest_case(task.fields, cands)
+        if parent is None:
+            continue
+        d = case_distance(task.fields, dict(cands)[parent])
+        if best is None or d < best[0] - 1e-12:
+            best = (d, pos, task, parent)
+    if best is None:
+        return pending[0], None
+    return best[2], best[3]
+
+
+def solve_order(tasks: list[CaseTask], seeds: list[Seed] = ()) -> list[tuple[CaseTask, str | None]]:
+    """The order a chain solves ``tasks`` in, with each task's warm start, if every solve succeeds."""
+    pending = sorted(tasks, key=lambda t: t.index)
+    solved = [(s.case_id, s.problem_hash, s.fields) for s in seeds]
+    out = []
+    while pending:
+        task, parent = _pick(pending, solved)
+        pending.remove(task)
+        out.append((task, parent))
+        solved.append((task.case_id, task.problem_hash, task.fields))
+    return out
+
+
+def plan_chains(tasks: list[CaseTask], seeds: list[Seed], chain_cases: int = CHAIN_CASES) -> list[list[CaseTask]]:
+    """Split the tasks into chains of at most ``chain_cases``: contiguous, near-equal stretches of the
+    solve order (neighbours in it are near each other, so each chain stays warm-startable).  The split
+    depends on the tasks and seeds only, never on how many workers run the chains."""
+    if chain_cases < 1:
+        raise ValueError("chain_cases must be >= 1")
+    order = [t for t, _ in solve_order(tasks, seeds)]
+    n = max(1, math.ceil(len(order) / chain_cases))
+    size, extra = divmod(len(order), n)
+    chains, start = [], 0
+    for k in range(n):
+        stop = start + size + (1 if k < extra else 0)
+        chains.append(order[start:stop])
+        start = stop
+    return [c for c in chains if c]
+
+
+class _CtrlC:
+    """Whether Ctrl-C was pressed during this run.
+
+    CasADi turns a KeyboardInterrupt inside IPOPT into the return status User_Requested_Stop, and the solve
+    carries on (LapProblem falls back to its next stage), so the chain checks this flag after every solve
+    and stops instead of storing an interrupted case as failed.
+    """
+
+    hit = False
+
+
+_CTRL_C = _CtrlC()
+
+
+@contextmanager
+def watch_ctrl_c():
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield  # a worker process (SIGINT ignored) or a host with its own handler: leave it alone
+        return
+
+    def handler(signum, frame):
+        _CTRL_C.hit = True
+        raise KeyboardInterrupt
+
+    _CTRL_C.hit = False
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
+
+
+# The LapProblems built in this process, by (factory, problem hash): the chains and polish jobs that one
+# process runs (all of them, serially) share one build.  A few are kept (a long-lived Dask worker).
+_PROBLEMS: OrderedDict = OrderedDict()
+PROBLEMS_KEPT = 4
+
+
+def forget_problems() -> None:
+    """Drop the problems built in this process (a new run builds afresh: the factory or model may differ)."""
+    _PROBLEMS.clear()
+
+
+def _problem(factory, problem_hash: str, spec: ProblemSpec):
+    """The problem of ``problem_hash``, built on first use in this process (or the exception its build
+    raised: every case of that problem then fails with the same message)."""
+    key = (factory, problem_hash)
+    if key in _PROBLEMS:
+        _PROBLEMS.move_to_end(key)
+        return _PROBLEMS[key]
+    try:
+        problem = factory(spec.track, spec.car, spec.mesh, list(spec.phases))
+    except Exception as exc:
+        problem = exc
+    _PROBLEMS[key] = problem
+    while len(_PROBLEMS) > PROBLEMS_KEPT:
+        _PROBLEMS.popitem(last=False)
+    return problem
+
+
+def run_chain(job: ChainJob) -> Iterator[tuple]:
+    """Solve a chain's tasks, each from the nearest ok solution so far (of the same problem).
+
+    Yields ``("started", case_id, warm_start_from)`` and ``("finished", CaseOutcome)``.  A solve that
+    raises is a failed case; KeyboardInterrupt stops the chain.
+    """
+    factory = job.factory or default_problem_factory()
+    solved: list[tuple[str, str, dict]] = [(s.case_id, s.problem_hash, s.fields) for s in job.seeds]
+    solutions: dict[str, Any] = {s.case_id: s.solution for s in job.seeds}
+    pending = sorted(job.tasks, key=lambda t: t.index)
+    while pending:
+        task, parent = _pick(pending, solved)
+        pending.remove(task)
+        yield ("started", task.case_id, parent)
+        t0 = time.perf_counter()
+        try:
+            problem = _problem(factory, task.problem_hash, job.problems[task.problem_hash])
+            if isinstance(problem, Exception):
+                raise RuntimeError(f"the problem could not be built ({_one_line(problem)})")
+            solution = problem.solve(task.conditions, warm_start=solutions.get(parent) if parent else None)
+            if _CTRL_C.hit or solution.stats.user_stopped:
+                raise KeyboardInterrupt  # Ctrl-C inside IPOPT: stop here, do not store this case
+            stats = solution.stats
+            # The NLP vectors travel with the outcome (about 0.2 MB): the boundary polish warm-starts from them.
+            outcome = CaseOutcome(task.case_id, stats.status, stats.message, solution,
+                                  parent if stats.warm_started else None, time.perf_counter() - t0)
+            if stats.ok:
+                reached = realised_fields(task.fields, solution.energy_kwh, solution.delta_t_k)
+                solved.append((task.case_id, task.problem_hash, reached))
+                solutions[task.case_id] = solution
+        except Exception as exc:
+            outcome = CaseOutcome(task.case_id, "failed", f"the solve raised {_one_line(exc)}", None, parent,
+                                  time.perf_counter() - t0)
+        yield ("finished", outcome)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Boundary polish
+
+
+@dataclass
+class PolishJob:
+    """Re-solve ``tasks`` in turn: the first warm from ``start`` (case ``start_id``), each next one from
+    the last improvement, for as long as each beats its incumbent lap time (``incumbents_s``) by more
+    than POLISH_REL_TOL."""
+
+    tasks: list[CaseTask]
+    incumbents_s: list[float]
+    start_id: str
+    start: Any                      # LapSolution with its NLP vectors
+    problems: dict[str, ProblemSpec]
+    factory: Callable[..., Any] | None = None
+
+
+def ok_outcome(outcome: CaseOutcome | None) -> bool:
+    return (outcome is not None and outcome.solution is not None and outcome.status in ("optimal", "acceptable")
+            and math.isfinite(getattr(outcome.solution, "lap_time_s", math.nan)))
+
+
+def plan_polish(chains: list[list[str]], outcomes: dict[str, CaseOutcome], tasks: dict[str, CaseTask],
+                problems: dict[str, ProblemSpec], factory=None) -> list[PolishJob]:
+    """Two polish jobs per chain boundary whose later chain started cold: that chain re-solved from its
+    head on, starting from the head's nearest case in the chain before; and the chain before, walked back
+    from that case, starting from the head.  ``chains``: the case ids of each chain in the order they
+    were solved."""
+    jobs: list[PolishJob] = []
+    for before, after in zip(chains, chains[1:], strict=False):
+        ok_after = [cid for cid in after if ok_outcome(outcomes.get(cid))]
+        if not ok_after or ok_after[0] != after[0] or outcomes[after[0]].warm_start_from is not None:
+            continue  # the head failed or was warm-started from the file: no cold start to check
+        head = tasks[after[0]]
+        cands = [(cid, realised_fields(tasks[cid].fields, outcomes[cid].solution.energy_kwh,
+                                       outcomes[cid].solution.delta_t_k))
+                 for cid in before if ok_outcome(outcomes.get(cid)) and tasks[cid].problem_hash == head.problem_hash]
+        near = nearest_case(head.fields, cands)
+        if near is None or case_distance(head.fields, dict(cands)[near]) >= POWER_MISMATCH:
+            continue  # nothing of the same problem and power limit to start from
+        walk_down = [tasks[cid] for cid in ok_after]
+        back = [cid for cid in before if ok_outcome(outcomes.get(cid))]
+        walk_up = [tasks[cid] for cid in reversed(back[:back.index(near) + 1])]
+        for walk, start_id in ((walk_down, near), (walk_up, head.case_id)):
+            jobs.append(PolishJob(walk, [outcomes[t.case_id].solution.lap_time_s for t in walk], start_id,
+                                  outcomes[start_id].solution, {head.problem_hash: problems[head.problem_hash]},
+                                  factory))
+    return jobs
+
+
+def run_polish(job: PolishJob) -> Iterator[tuple]:
+    """Yields ``("polish_started", case_id, start_id)`` and ``("polished", CaseOutcome, improved)``."""
+    factory = job.factory or default_problem_factory()
+    problem_hash, spec = next(iter(job.problems.items()))
+    problem = _problem(factory, problem_hash, spec)
+    if isinstance(problem, Exception):
+        return
+    start, start_id = job.start, job.start_id
+    for task, incumbent in zip(job.tasks, job.incumbents_s, strict=True):
+        yield ("polish_started", task.case_id, start_id)
+        t0 = time.perf_counter()
+        try:
+            solution = problem.solve(task.conditions, warm_start=start, cold_fallback=False)
+        except Exception:
+            return  # a polish re-solve that raises changes nothing: the stored case stands
+        if _CTRL_C.hit or solution.stats.user_stopped:
+            raise KeyboardInterrupt
+        stats = solution.stats
+        improved = bool(stats.ok and stats.warm_started
+                        and solution.lap_time_s < incumbent * (1.0 - POLISH_REL_TOL))
+        yield ("polished", CaseOutcome(task.case_id, stats.status, stats.message, solution, start_id,
+                                       time.perf_counter() - t0), improved)
+        if not improved:
+            return
+        start, start_id = solution, task.case_id

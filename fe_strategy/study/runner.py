@@ -1,0 +1,260 @@
+"""Solve a study: every case once per spec hash, warm-started from the nearest solved case, stored atomically.
+
+    run = run_study("studies/reference.toml")          # results/reference.h5
+    run.failed                                          # cases that are not results (status and message)
+
+* A case whose spec hash is stored with status ``optimal`` is not solved again (unless ``force``): an
+  interrupted study resumes where it stopped.  Every finished case is written at once (atomically), so
+  Ctrl-C or a crash loses at most the case being solved.
+* The LapProblem (the NLP) is built once per (track, car, mesh, phases) in each process and re-solved.
+* Warm starts: each case starts from the *nearest* case already solved (``case_distance``): the same
+  power limit first, then the smallest normalised distance in caps, SOC, temperatures and scales.  The
+  order of solving is chosen so that every case has a near neighbour solved before it (Prim's order on
+  that distance); the first case of a chain is solved cold unless the file has a solution to start from.
+* Chains: that order is cut into chains of at most ``CHAIN_CASES`` consecutive cases; each chain starts
+  cold (or from the file) and is solved by one process with its own LapProblem (``fe_strategy.study.parallel``);
+  ``workers`` only says how many chains run at once.  The chains, and so every warm start, depend on the
+  cases and nothing else, so serial, ``--workers N`` and Dask runs give the same results.
+* Boundary polish: the lap OCP has local optima, and a chain's cold start can land on another one than
+  the warm chain beside it.  After the chains, each chain's first case is re-solved warm from its nearest
+  case in the chain before it, and that case from the chain's first case; a re-solve that is faster by
+  more than ``POLISH_REL_TOL`` replaces the stored case and the polish walks on down that chain while it
+  keeps improving.  A case keeps the fastest of its solves.  Only this process writes.
+
+Tests inject a fake problem through ``problem_factory`` (or by setting ``PROBLEM_FACTORY``): any callable
+``factory(track, car, mesh, phases)`` returning an object with ``solve(conditions, warm_start)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fe_strategy.errors import OptionError
+from fe_strategy.study import store as results
+from fe_strategy.study.chains import (
+    CHAIN_CASES,
+    CaseOutcome,
+    CaseTask,
+    ChainJob,
+    PolishJob,
+    ProblemSpec,
+    Seed,
+    default_problem_factory,
+    forget_problems,
+    ok_outcome,
+    plan_chains,
+    plan_polish,
+    run_chain,
+    run_polish,
+    watch_ctrl_c,
+)
+from fe_strategy.study.parallel import Backend, SerialBackend, WorkerLost, make_backend
+from fe_strategy.study.spec import ResolvedStudy, load_study, resolve_study
+from fe_strategy.study.warm_start import realised_fields
+
+__all__ = ["PROBLEM_FACTORY", "Reporter", "StudyRun", "default_output", "run_study"]
+
+#: The LapProblem factory used when run_study is not given one; None: fe_strategy.ocp.problem.LapProblem.
+#: Tests set this (monkeypatch) to a fake with the same constructor and ``solve``.
+PROBLEM_FACTORY: Callable[..., Any] | None = None
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reporting
+
+
+class Reporter:
+    """Progress callbacks of run_study (all no-ops here; the CLI shows a rich progress bar)."""
+
+    def begin(self, study: ResolvedStudy, todo: list[str], reused: list[str], out: Path) -> None:
+        pass
+
+    def case_started(self, case_id: str, warm_start_from: str | None) -> None:
+        pass
+
+    def case_finished(self, summary: results.CaseSummary) -> None:
+        pass
+
+    def polish_started(self, case_id: str, warm_start_from: str) -> None:
+        pass
+
+    def case_polished(self, case_id: str, lap_time_s: float | None, previous_lap_time_s: float,
+                      improved: bool) -> None:
+        """A boundary re-solve finished: its lap time (None: it did not converge), the stored one, and
+        whether it replaced the stored case."""
+
+    def end(self) -> None:
+        pass
+
+
+@dataclass
+class StudyRun:
+    path: Path
+    study: ResolvedStudy
+    summaries: list[results.CaseSummary]      # the study's cases, in study order, as stored
+    solved: list[str]                          # solved in this run, in the order they finished
+    reused: list[str]                          # already in the file with the same spec hash, optimal
+    other_cases: list[str]                     # in the file but not in this study
+    polished: list[str] = field(default_factory=list)   # replaced by a faster boundary re-solve
+
+    @property
+    def failed(self) -> list[results.CaseSummary]:
+        return [s for s in self.summaries if not s.ok]
+
+
+def default_output(study: ResolvedStudy, mesh_intervals: int | None = None) -> Path:
+    """results/<study name>.h5; with --mesh-intervals K, results/<name>_k<K>.h5 (a quick run never
+    overwrites the study's full-accuracy results)."""
+    suffix = f"_k{mesh_intervals}" if mesh_intervals is not None else ""
+    return Path("results") / f"{study.name}{suffix}.h5"
+
+
+def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, *, force: bool = False,
+              workers: int = 1, mesh_intervals: int | None = None, problem_factory: Callable[..., Any] | None = None,
+              reporter: Reporter | None = None, backend: Backend | None = None, chain_cases: int | None = None,
+              polish: bool = True) -> StudyRun:
+    """Solve every case of a study that is not already in ``out``; returns what is stored afterwards.
+
+    ``workers``: chains solved at once (the chains themselves never depend on it); ``chain_cases``:
+    cases per chain (default CHAIN_CASES); ``polish``: re-solve at the chain boundaries (see the module
+    docstring)."""
+    if not isinstance(study, ResolvedStudy):
+        path = Path(study)
+        study = resolve_study(load_study(path), path, mesh_intervals)
+    elif mesh_intervals is not None:
+        raise ValueError("mesh_intervals applies when run_study resolves the study itself")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise OptionError("workers", f"{{option}}: {workers!r} is not allowed; give a whole number >= 1")
+    out = Path(out) if out is not None else default_output(study, study.mesh_intervals_override)
+    results.check_results_file(out, must_exist=False)  # a foreign file: stop before solving anything
+    reporter = reporter or Reporter()
+    factory = problem_factory or PROBLEM_FACTORY or default_problem_factory()
+
+    track_fp = results.track_fingerprint(study.track, study.track_ref)
+    specs, hashes, problems, tasks = {}, {}, {}, {}
+    for case in study.cases:
+        ph = results.problem_hash(track_fp, case.car, study.mesh, case.phases)
+        specs[case.case_id] = results.case_spec(case, study, track_fp)
+        hashes[case.case_id] = results.spec_hash(case, study, track_fp)
+        problems.setdefault(ph, ProblemSpec(study.track, case.car, study.mesh, case.phases))
+        tasks[case.case_id] = CaseTask(case.case_id, case.index, dict(case.fields), case.conditions, ph)
+
+    stored = {s.case_id: s for s in results.read_summaries(out)} if out.exists() else {}
+    todo, reused = [], []
+    for case in study.cases:
+        s = stored.get(case.case_id)
+        if not force and s is not None and s.spec_hash == hashes[case.case_id] and s.status in results.FINAL_STATUSES:
+            reused.append(case.case_id)
+        else:
+            todo.append(tasks[case.case_id])
+    other = [cid for cid in stored if cid not in specs]
+
+    # Warm starts from the file: its results of the same problems (not with --force: then nothing old is
+    # trusted, not even as a starting point).
+    seeds: list[Seed] = []
+    if not force and todo:
+        wanted = {t.problem_hash for t in todo}
+        for s in stored.values():
+            if s.ok and s.has_trajectory and s.problem_hash in wanted:
+                fields_ = realised_fields({k: s.spec.get(k) for k in tasks[todo[0].case_id].fields}, s.energy_kwh,
+                                          s.delta_t_k)
+                seeds.append(Seed(s.case_id, s.problem_hash, fields_, results.load_solution(out, s.case_id)))
+
+    forget_problems()
+    reporter.begin(study, [t.case_id for t in todo], reused, out)
+    solved: list[str] = []
+    polished: list[str] = []
+    try:
+        if todo:
+            chains = plan_chains(todo, seeds, CHAIN_CASES if chain_cases is None else chain_cases)
+            jobs = [ChainJob(chain, {t.problem_hash: problems[t.problem_hash] for t in chain}, seeds, factory)
+                    for chain in chains]
+            if backend is None:
+                backend = SerialBackend() if len(jobs) == 1 or workers == 1 else make_backend(min(workers, len(jobs)))
+            with watch_ctrl_c():
+                outcomes, order = _collect(backend, jobs, out, study, specs, hashes, tasks, reporter)
+                solved = [cid for ids in order for cid in ids]
+                if polish:
+                    polish_jobs = plan_polish(order, outcomes, tasks, problems, factory)
+                    if polish_jobs:
+                        polished = _collect_polish(backend, polish_jobs, outcomes, out, study, specs, hashes, tasks,
+                                                   reporter)
+    finally:
+        reporter.end()
+    summaries = results.read_summaries(out, [c.case_id for c in study.cases])
+    return StudyRun(out, study, summaries, solved, reused, other, polished)
+
+
+def _finish(events):
+    close = getattr(events, "close", None)
+    if close is not None:
+        close()  # a process backend stops its workers
+
+
+def _collect(backend: Backend, jobs: list[ChainJob], out: Path, study: ResolvedStudy, specs, hashes, tasks,
+             reporter: Reporter) -> tuple[dict[str, CaseOutcome], list[list[str]]]:
+    """Run the chains on the backend and store every case as it finishes; returns the outcomes and, per
+    chain, the ids in the order they finished."""
+    outcomes: dict[str, CaseOutcome] = {}
+    order: list[list[str]] = [[] for _ in jobs]
+
+    def store(job_index: int, outcome: CaseOutcome) -> None:
+        _store(out, study, outcome, specs, hashes, tasks)
+        outcomes[outcome.case_id] = outcome
+        order[job_index].append(outcome.case_id)
+        reporter.case_finished(results.read_summary(out, outcome.case_id))
+
+    events = backend.run(jobs, run_chain)
+    try:
+        for job_index, event in events:
+            if isinstance(event, WorkerLost):
+                for t in jobs[job_index].tasks:
+                    if t.case_id not in outcomes:
+                        store(job_index, CaseOutcome(t.case_id, "failed", event.message))
+            elif event[0] == "started":
+                reporter.case_started(event[1], event[2])
+            elif event[0] == "finished":
+                store(job_index, event[1])
+    finally:
+        _finish(events)
+    return outcomes, order
+
+
+def _collect_polish(backend: Backend, jobs: list[PolishJob], outcomes: dict[str, CaseOutcome], out: Path,
+                    study: ResolvedStudy, specs, hashes, tasks, reporter: Reporter) -> list[str]:
+    """Run the polish jobs; a re-solve faster than everything stored for its case replaces it (so the
+    result does not depend on the order the jobs finish in).  Returns the replaced ids."""
+    best_s = {cid: o.solution.lap_time_s for cid, o in outcomes.items() if ok_outcome(o)}
+    replaced: list[str] = []
+    events = backend.run(jobs, run_polish)
+    try:
+        for _, event in events:
+            if isinstance(event, WorkerLost):
+                continue  # a lost polish job changes nothing
+            if event[0] == "polish_started":
+                reporter.polish_started(event[1], event[2])
+                continue
+            outcome, improved = event[1], event[2]
+            lap = outcome.solution.lap_time_s if ok_outcome(outcome) else None
+            previous = best_s[outcome.case_id]
+            better = improved and lap is not None and lap < previous
+            if better:
+                _store(out, study, outcome, specs, hashes, tasks)
+                best_s[outcome.case_id] = lap
+                if outcome.case_id not in replaced:
+                    replaced.append(outcome.case_id)
+            reporter.case_polished(outcome.case_id, lap, previous, better)
+    finally:
+        _finish(events)
+    return replaced
+
+
+def _store(out: Path, study: ResolvedStudy, outcome: CaseOutcome, specs, hashes, tasks) -> None:
+    task = tasks[outcome.case_id]
+    results.write_case(out, outcome.case_id, spec=specs[outcome.case_id], spec_hash=hashes[outcome.case_id],
+                       problem_hash=task.problem_hash, solution=outcome.solution, status=outcome.status,
+                       message=outcome.message, index=task.index, warm_start_from=outcome.warm_start_from,
+                       study_name=study.name)
