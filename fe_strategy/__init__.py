@@ -19,11 +19,12 @@ import importlib
 
 from fe_strategy.version import __version__
 
-# Public name -> module that defines it.
-_API = {
+# Public name -> module that defines it (or (module, name there)).
+_API: dict[str, str | tuple[str, str]] = {
     "Lap": "fe_strategy.api",
     "SweepResult": "fe_strategy.api",
-    "Conditions": "fe_strategy.ocp.conditions",
+    "Conditions": ("fe_strategy.ocp.conditions", "LapConditions"),
+    "LapConditions": "fe_strategy.ocp.conditions",
     "Phase": "fe_strategy.ocp.conditions",
     "Mesh": "fe_strategy.ocp.mesh",
     "SolverOptions": "fe_strategy.ocp.ipopt",
@@ -46,6 +47,7 @@ _API = {
     "UserError": "fe_strategy.errors",
     "SpecError": "fe_strategy.errors",
     "ConditionsError": "fe_strategy.errors",
+    "OptionError": "fe_strategy.errors",
 }
 
 __all__ = ["__version__", *_API]
@@ -54,7 +56,8 @@ __all__ = ["__version__", *_API]
 def __getattr__(name: str):
     if name not in _API:
         raise AttributeError(f"module 'fe_strategy' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_API[name]), name)
+    module, attribute = _API[name] if isinstance(_API[name], tuple) else (_API[name], name)
+    value = getattr(importlib.import_module(module), attribute)
     globals()[name] = value
     return value
 

@@ -49,7 +49,7 @@ class Transcription:
         t0 = time.perf_counter()
         N, Kd = self.n_nodes, self.n_colloc_points
         Xs = ca.MX.sym("X", self.n_states, N)
-        Ws = ca.MX.sym("W", self.n_controls, Kd)   # one rate per collocation point (per interval stalled)
+        Ws = ca.MX.sym("W", self.n_controls, Kd)   # one rate per collocation point (decisions.md)
         Zs = ca.MX.sym("Z", self.n_algebraic, Kd)
         P = ca.MX.sym("P", len(PARAMETERS))
         # Track data are constants of this NLP (the compiled library is cached per circuit and mesh).

@@ -20,13 +20,11 @@ from typing import Any
 from fe_strategy.ocp.problem import LapProblem
 from fe_strategy.study.warm_start import POWER_MISMATCH, case_distance, nearest_case, realised_fields
 
-# Cases per chain.  A long warm chain drifts into the local optimum it started in (measured at Marrakesh:
-# a chain from 2.1 kWh down to 1.2 kWh ended 0.8 % slower at 1.2 kWh than a chain started cold at 1.6 kWh),
-# and a fixed length keeps the chains, hence the results, independent of the number of workers.  Five
-# makes a 10-point sweep two chains: both cores busy, one extra cold start.
+# Cases per chain: a long warm chain drifts into the local optimum it started in, and a fixed length keeps
+# the results independent of the number of workers (decisions.md, "Warm-chain length").
 CHAIN_CASES = 5
-# A boundary re-solve replaces a stored case when its lap is faster by more than this fraction (about
-# 7 ms on a 74 s lap: above the solver's tolerance, below the 0.05 % that local optima differ by).
+# A boundary re-solve replaces a stored case when faster by more than this fraction of its lap
+# (decisions.md, "Boundary-polish threshold").
 POLISH_REL_TOL = 1e-4
 
 

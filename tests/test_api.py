@@ -1,0 +1,66 @@
+"""The curated API: README's example runs as shown, and the API behaves as documented."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+import fe_strategy as fe
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def readme_example() -> str:
+    section = README.read_text().split("## Python API", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+@pytest.mark.slow
+def test_the_readme_example_runs_and_its_laps_behave(capsys):
+    namespace: dict = {}
+    exec(compile(readme_example(), "README.md:Python API", "exec"), namespace)
+    sol, curve = namespace["sol"], namespace["curve"]
+    assert sol.stats.status == "optimal"
+    assert sol.energy_kwh == pytest.approx(1.6, abs=1e-4)        # the cap binds
+    times = curve.lap_time_s
+    assert set(times) == {2.0, 1.8, 1.6}
+    # Less energy, a slower lap; and the sweep's 1.6 kWh lap is the same physics as the direct solve.
+    assert times[1.6] > times[1.8] > times[2.0]
+    assert times[1.6] == pytest.approx(sol.lap_time_s, rel=2e-2)
+    assert "t_lap =" in capsys.readouterr().out
+
+
+def test_every_public_name_resolves_and_a_typo_is_an_attribute_error():
+    for name in fe.__all__:
+        assert getattr(fe, name) is not None, name
+    assert fe.Conditions is fe.LapConditions
+    with pytest.raises(AttributeError):
+        fe.load_trak  # noqa: B018
+
+
+def test_a_power_mode_is_resolved_with_the_car_and_a_bad_condition_is_a_value_error():
+    car = fe.load_car("gen2")
+    c = fe.Conditions(power_mode="qualifying", t_ambient_c=30.0).resolve(car)
+    assert c.power_limit_kw == car.power_limit_kw("qualifying") and c.t_batt0_c == 30.0
+    assert c.cooling_scale == car.cooling.cooling_scale
+    assert fe.Conditions(power_limit_kw=150.0).resolve(car).power_limit_kw == 150.0
+    with pytest.raises(ValueError, match="soc0"):
+        fe.Conditions(soc0=1.5)
+    with pytest.raises(fe.ConditionsError, match="power_mode"):
+        fe.Conditions(power_mode="sprint")
+
+
+def test_an_unknown_channel_is_a_key_error_naming_the_channels(fake_problem):
+    track, car = fe.load_track("test_circuit"), fe.load_car("gen2")
+    lap = fe.Lap(track, car, mesh=fe.Mesh(intervals=20))
+    lap._problem = fake_problem(track, car, lap.mesh, [])
+    sol = lap.solve(energy_cap_kwh=0.6)
+    assert sol["u"] is sol.channels["u"] and sol.unit("u") == "m/s"
+    with pytest.raises(KeyError, match="no channel 'speed'.*u"):
+        sol["speed"]
+    with pytest.raises(AttributeError):
+        sol.u  # noqa: B018  (channels are not attributes: a typo must not pass)
+    with pytest.raises(fe.OptionError, match="energy_cap"):
+        lap.solve(energy_cap=0.6)
