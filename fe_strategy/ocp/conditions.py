@@ -40,6 +40,7 @@ class ConditionInfo:
     binding_tol: float | None = None      # caps: absolute tolerance of "the cap binds", in the unit
     reached_by: str | None = None         # caps: the lap figure that reaches it (energy_kwh, delta_t_k)
     choices: tuple[str, ...] = ()
+    limit: bool = False                   # a limit: "none" is its loosest value and a lower value is tighter
 
 
 def _condition(default: Any, **info) -> Any:
@@ -64,11 +65,11 @@ class LapConditions:
     energy_cap_kwh: float | None = _condition(
         None, unit="kWh", doc="net RESS energy allowed over the lap, kWh",
         allowed="a number in (0, 100] kWh or \"none\"", low=0.0, low_open=True, high=100.0, none_word=True,
-        distance_scale=0.5, grid_prefix="e", binding_tol=0.005, reached_by="energy_kwh")
+        distance_scale=0.5, grid_prefix="e", binding_tol=0.005, reached_by="energy_kwh", limit=True)
     delta_t_cap_k: float | None = _condition(
         None, unit="K", doc="battery temperature rise allowed over the lap, K",
         allowed="a number in (0, 100] K or \"none\"", low=0.0, low_open=True, high=100.0, none_word=True,
-        distance_scale=1.0, grid_prefix="dt", binding_tol=0.01, reached_by="delta_t_k")
+        distance_scale=1.0, grid_prefix="dt", binding_tol=0.01, reached_by="delta_t_k", limit=True)
     soc0: float = _condition(
         1.0, unit="-", doc="state of charge at the start of the lap", allowed="a number in [0, 1]",
         low=0.0, high=1.0, distance_scale=0.5, grid_prefix="soc")
@@ -87,7 +88,8 @@ class LapConditions:
         none_word=True, distance_scale=1.0, grid_prefix="cool")
     lap_time_max_s: float | None = _condition(
         None, unit="s", doc="lap time the solution must not exceed, s", allowed="a number in (0, 3600] s or "
-        "\"none\"", low=0.0, low_open=True, high=3600.0, none_word=True, distance_scale=5.0, grid_prefix="tmax")
+        "\"none\"", low=0.0, low_open=True, high=3600.0, none_word=True, distance_scale=5.0, grid_prefix="tmax",
+        limit=True)
 
     def __post_init__(self):
         if self.power_mode is not None and self.power_mode not in POWER_MODES:
@@ -146,6 +148,8 @@ PARAMETERS = ("t_ambient_k", "resistance_scale", "cooling_scale", "t_batt0_k", "
 CONDITION_INFO: dict[str, ConditionInfo] = {f.name: f.metadata["condition"] for f in dataclasses.fields(LapConditions)}
 #: The numeric conditions in the order stored and printed (power_mode resolves into power_limit_kw).
 CONDITION_FIELDS: tuple[str, ...] = tuple(n for n, i in CONDITION_INFO.items() if not i.choices)
+#: The limits ("none" is the loosest value, a lower one tighter).
+LIMITS: tuple[str, ...] = tuple(n for n, i in CONDITION_INFO.items() if i.limit)
 #: The caps, and what a solved lap reaches of each.
 CAPS: dict[str, str] = {n: i.reached_by for n, i in CONDITION_INFO.items() if i.reached_by}
 #: Warm-start distance scales (the power limit is compared separately: another limit is always far).

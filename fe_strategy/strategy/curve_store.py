@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from fe_strategy.errors import UserError
+from fe_strategy.ocp.conditions import CONDITION_FIELDS
 from fe_strategy.strategy.energy_curve import (
     DEFAULT_BINDING_TOL_KWH,
     DEFAULT_BINDING_TOL_REL,
@@ -36,8 +37,7 @@ from fe_strategy.study import store as results
 __all__ = ["FileFit", "fit_file", "has_fit", "read_stored_fit", "store_fit"]
 
 # Case fields that must agree between the points of one curve (all but the energy cap).
-_SAME = ("power_limit_kw", "delta_t_cap_k", "soc0", "t_batt0_c", "t_ambient_c", "resistance_scale", "cooling_scale",
-         "lap_time_max_s", "car", "track")
+_SAME = (*(name for name in CONDITION_FIELDS if name != "energy_cap_kwh"), "car", "track")
 
 
 @dataclass

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from fe_strategy.errors import UserError
+from fe_strategy.ocp.conditions import BINDING_TOL_REL, CONDITION_INFO
 
 #: HDF5 group of a results file that holds the energy curve.
 FIT_GROUP = "fits/energy"
@@ -26,9 +27,9 @@ FIT_GROUP = "fits/energy"
 #: Energies this close to a domain end count as on it: sums like 34 * (51 / 34) round off.
 EDGE_TOL_KWH = 1e-9
 
-#: A cap is binding unless the car used clearly less than it: more than both of these below.
-DEFAULT_BINDING_TOL_KWH = 0.005
-DEFAULT_BINDING_TOL_REL = 0.005
+#: A cap is binding unless the car used clearly less than it (the one declaration: ocp.conditions).
+DEFAULT_BINDING_TOL_KWH = CONDITION_INFO["energy_cap_kwh"].binding_tol
+DEFAULT_BINDING_TOL_REL = BINDING_TOL_REL
 
 
 class CurveDomainError(UserError, ValueError):

@@ -17,7 +17,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
+from fe_strategy.data.cars import Car
+from fe_strategy.data.track import Track
+from fe_strategy.ocp.conditions import LapConditions, Phase
+from fe_strategy.ocp.mesh import Mesh
 from fe_strategy.ocp.problem import LapProblem
+from fe_strategy.ocp.solution import LapSolution
 from fe_strategy.study.warm_start import POWER_MISMATCH, case_distance, nearest_case, realised_fields
 
 # Cases per chain: a long warm chain drifts into the local optimum it started in, and a fixed length keeps
@@ -39,7 +44,7 @@ class CaseTask:
     case_id: str
     index: int
     fields: dict
-    conditions: Any                 # LapConditions
+    conditions: LapConditions
     problem_hash: str
 
 
@@ -47,10 +52,10 @@ class CaseTask:
 class ProblemSpec:
     """What a worker needs to build one LapProblem."""
 
-    track: Any
-    car: Any
-    mesh: Any
-    phases: tuple
+    track: Track
+    car: Car
+    mesh: Mesh
+    phases: tuple[Phase, ...]
 
 
 @dataclass
@@ -76,7 +81,7 @@ class CaseOutcome:
     case_id: str
     status: str
     message: str
-    solution: Any = None            # LapSolution without its NLP vectors, or None if the solve raised
+    solution: LapSolution | None = None   # None if the solve raised
     warm_start_from: str | None = None
     wall_s: float = 0.0
 
@@ -241,7 +246,7 @@ class PolishJob:
     tasks: list[CaseTask]
     incumbents_s: list[float]
     start_id: str
-    start: Any                      # LapSolution with its NLP vectors
+    start: LapSolution              # with its NLP vectors
     problems: dict[str, ProblemSpec]
     factory: Callable[..., Any] | None = None
 

@@ -28,6 +28,9 @@ from typing import Any
 from pydantic import ValidationError
 
 from fe_strategy.errors import OptionError, UserError
+from fe_strategy.ocp.conditions import CONDITION_INFO, LIMITS
+from fe_strategy.study.parallel import DaskBackend
+from fe_strategy.study.runner import StudyRun, run_study
 from fe_strategy.study.spec import (
     CASE_FIELDS,
     CaseFields,
@@ -52,9 +55,9 @@ VALUES_OPTION = {"energy": "--caps", "thermal": "--caps", "param": "--values"}
 MAX_POINTS = 1000
 CAR_PREFIX = "car."
 # Fields that are caps: "none" (no cap) is the least constrained value, then the highest.
-CAP_FIELDS = ("energy_cap_kwh", "delta_t_cap_k", "lap_time_max_s")
-UNITS = {"energy_cap_kwh": "kWh", "delta_t_cap_k": "K", "power_limit_kw": "kW", "t_batt0_c": "degC",
-         "t_ambient_c": "degC", "lap_time_max_s": "s"}
+CAP_FIELDS = LIMITS
+# Units of the swept conditions, shown in column heads (none for a dimensionless one).
+UNITS = {name: info.unit for name, info in CONDITION_INFO.items() if info.unit != "-"}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -323,9 +326,9 @@ def _car_sweep(spec, path, parameter, numbers, base_id, base, mesh_intervals, op
 @dataclass
 class SweepRun:
     sweep: Sweep
-    run: Any                                    # fe_strategy.study.runner.StudyRun
+    run: StudyRun
     summaries: dict[str, Any] = field(default_factory=dict)   # case id -> CaseSummary
-    fit: Any = None                             # fe_strategy.strategy.energy_curve.FitResult (energy sweeps)
+    fit: Any = None                             # set by strategy.curve_store.fit_sweep (energy sweeps)
     fit_error: str | None = None                # why there is no fit
 
     @property
@@ -345,8 +348,6 @@ def run_sweep(sweep: Sweep, out: str | Path | None = None, *, force: bool = Fals
 
     ``workers``: chains run at once (default 1; with ``scheduler``, the cluster's worker threads).
     """
-    from fe_strategy.study.parallel import DaskBackend
-    from fe_strategy.study.runner import run_study
 
     study = sweep.study
     out = Path(out) if out is not None else default_sweep_output(study, sweep.kind, sweep.parameter,
