@@ -64,3 +64,10 @@ def test_an_unknown_channel_is_a_key_error_naming_the_channels(fake_problem):
         sol.u  # noqa: B018  (channels are not attributes: a typo must not pass)
     with pytest.raises(fe.OptionError, match="energy_cap"):
         lap.solve(energy_cap=0.6)
+
+
+def test_the_readme_names_the_codes_default_mesh():
+    # README says the default once; it must be what Mesh() is.
+    found = re.search(r"the default \((\d+) LGR-(\d) intervals\)", README.read_text())
+    assert found, "README no longer states the default mesh"
+    assert (int(found.group(1)), int(found.group(2))) == (fe.Mesh().intervals, fe.Mesh().degree)

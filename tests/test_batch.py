@@ -15,9 +15,10 @@ import h5py
 import pytest
 from conftest import FakeLapProblem
 
-from fe_strategy import results
-from fe_strategy.batch import energy_grid_ids, find_studies, load_batch, run_batch
 from fe_strategy.errors import UserError
+from fe_strategy.report.reproduce import run_paper_batch
+from fe_strategy.study import store as results
+from fe_strategy.study.batch import energy_grid_ids, find_studies, load_batch, run_batch
 
 PAPER_DIR = Path(__file__).resolve().parent.parent / "studies" / "paper"
 K = 20
@@ -44,8 +45,8 @@ PAPER_NUMBERS = [
 
 
 class ScaledFake(FakeLapProblem):
-    """FakeLapProblem with 1.5 times the RESS energy: on Marrakesh its unconstrained Gen2 lap then uses
-    about 2.2 kWh (the real car about 2.03), so the paper's energy caps bind and the sweeps can be fitted."""
+    """FakeLapProblem with 1.5 times the RESS energy, so that on Marrakesh its unconstrained Gen2 lap uses more
+    than the paper's energy caps, the caps bind and the sweeps can be fitted (docs/decisions.md)."""
 
     SCALE = 1.5
 
@@ -67,7 +68,7 @@ def paper_copy(tmp_path):
 
 @pytest.fixture
 def scaled(fake_problem, monkeypatch):
-    import fe_strategy.runner as runner
+    import fe_strategy.study.runner as runner
 
     monkeypatch.setattr(runner, "PROBLEM_FACTORY", ScaledFake)
     for knob in ("interrupt_at", "fail_when", "raise_when"):
@@ -103,9 +104,21 @@ def test_the_committed_studies_resolve_in_section_order():
         assert "25 degC assumed" in (PAPER_DIR / f"{name}.toml").read_text()
 
 
-def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_path, scaled):
+def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_path, scaled, monkeypatch):
+    from fe_strategy.report import paper_values
+
+    every = paper_values.paper_values()
+    used = set()
+
+    class Recording(dict):
+        def __getitem__(self, key):
+            used.add(key)
+            return super().__getitem__(key)
+
+    monkeypatch.setattr(paper_values, "paper_values", lambda: Recording(every))
     out = tmp_path / "out"
-    batch = run_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake)
+    batch = run_paper_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake)
+    assert used == set(every), ("paper_values.toml entries the report never reads", sorted(set(every) - used))
     assert batch.exit_code == 0, (batch.failed, batch.fit_errors)
     assert batch.report_path == out / f"report_k{K}.md"
     report = batch.report_path.read_text()
@@ -159,19 +172,19 @@ def test_resume_reuses_solved_cases(paper_copy, tmp_path, scaled):
     n_cases = sum(len(s.cases) for _, s in load_batch(paper_copy))
     scaled.interrupt_at = 20
     with pytest.raises(KeyboardInterrupt):
-        run_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake)
+        run_paper_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake)
     assert len(scaled.calls) == 20
     # Stored so far: the cases finished before the 20th call (some calls are boundary re-solves).
     stored = sum(1 for f in out.glob("*.h5") for s in results.read_summaries(f) if s.ok)
     assert 0 < stored < 20
     scaled.interrupt_at = None
-    first = run_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, report=False)
+    first = run_paper_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, report=False)
     assert first.exit_code == 0, (first.failed, first.fit_errors)
     solved = sum(len(s.solved) for s in first.studies)
     reused = sum(len(s.reused) for s in first.studies)
     assert solved == n_cases - stored and reused == stored   # the interrupted solve was not stored
     calls = len(scaled.calls)
-    again = run_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, figures=False)
+    again = run_paper_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, figures=False)
     assert len(scaled.calls) == calls                   # nothing solved again
     assert all(not s.solved and len(s.reused) == len(s.study.cases) for s in again.studies)
     assert again.exit_code == 0 and "| 4.2 | sec4.2_energy_sweep | 13 | 0 | 13 |" in again.report_path.read_text()
@@ -202,7 +215,7 @@ def test_a_bad_study_stops_the_batch_before_anything_is_solved(paper_copy, tmp_p
     shutil.copy(paper_copy / "sec4.1_references.toml", twin)
     bad.write_text(bad.read_text().replace("soc0 = 1.5", "soc0 = 0.5"))
     with pytest.raises(UserError, match="also the name of"):
-        run_batch(paper_copy, tmp_path / "out", mesh_intervals=K, problem_factory=ScaledFake)
+        run_paper_batch(paper_copy, tmp_path / "out", mesh_intervals=K, problem_factory=ScaledFake)
 
 
 def test_a_study_outside_the_paper_is_listed_and_missing_sections_say_not_run(tmp_path, scaled):
@@ -210,11 +223,31 @@ def test_a_study_outside_the_paper_is_listed_and_missing_sections_say_not_run(tm
     folder.mkdir()
     shutil.copy(PAPER_DIR / "sec4.3.3_resistance.toml", folder)
     (folder / "extra.toml").write_text('track = "test_circuit"\ncar = "gen2"\n[[cases]]\nid = "a"\n')
-    batch = run_batch(folder, tmp_path / "out", mesh_intervals=K, problem_factory=ScaledFake, figures=False)
+    batch = run_paper_batch(folder, tmp_path / "out", mesh_intervals=K, problem_factory=ScaledFake, figures=False)
     report = batch.report_path.read_text()
     assert "Not run: study `sec4.1_references` is not in this batch." in report
     assert "## Other studies in the batch" in report and "`extra`" in report
     assert re.search(r"^\| 4\.3\.3 \| sec4\.3\.3_resistance \| 3 \| 3 \| 0 \|", report, re.M)
+
+
+def test_the_study_layer_batch_only_solves(tmp_path, scaled):
+    """study.batch.run_batch solves and nothing else: no fit, no report (the report layer adds them through its
+    hooks, which run in order: after each study's solves, then once after the last study)."""
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    shutil.copy(PAPER_DIR / "sec4.2_energy_sweep.toml", folder)
+    shutil.copy(PAPER_DIR / "sec4.3.3_resistance.toml", folder)
+    out = tmp_path / "out"
+    events = []
+    batch = run_batch(folder, out, mesh_intervals=K, problem_factory=ScaledFake,
+                      after_study=lambda r: events.append(("study", r.name, r.wall_s)),
+                      after_batch=lambda b: events.append(("batch", len(b.studies), b.wall_s > 0)))
+    assert batch.exit_code == 0 and len(batch.studies) == 2
+    assert events == [("study", "sec4.2_energy_sweep", 0.0), ("study", "sec4.3.3_resistance", 0.0),
+                      ("batch", 2, True)]
+    with h5py.File(out / f"sec4.2_energy_sweep_k{K}.h5") as f:
+        assert "fits" not in f
+    assert not list(out.glob("*.md")) and not list(out.glob("figures*"))
 
 
 @pytest.mark.slow
@@ -228,7 +261,7 @@ def test_real_solver_one_case_per_section(paper_copy, tmp_path):
             "sec4.3.2_thermal_caps": ["dt0.48"], "sec4.3.3_resistance": ["r1.2"],
             "sec4.4_gen2_gen3": ["table7_gen3"]}
     t0 = time.perf_counter()
-    batch = run_batch(paper_copy, tmp_path / "out", mesh_intervals=40, only=only)
+    batch = run_paper_batch(paper_copy, tmp_path / "out", mesh_intervals=40, only=only)
     elapsed = time.perf_counter() - t0
     assert not batch.failed, [(n, s.case_id, s.status, s.message) for n, s in batch.failed]
     report = batch.report_path.read_text()

@@ -1,4 +1,4 @@
-"""fe_strategy.analysis.fit_store: the energy curve of a results file, from synthetic stored cases."""
+"""fe_strategy.strategy.curve_store: the energy curve of a results file, from synthetic stored cases."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import h5py
 import numpy as np
 import pytest
 
-from fe_strategy import results
-from fe_strategy.analysis.fit import FIT_GROUP, read_fit
-from fe_strategy.analysis.fit_store import fit_file, read_stored_fit, store_fit
 from fe_strategy.errors import UserError
+from fe_strategy.strategy.curve_store import fit_file, read_stored_fit, store_fit
+from fe_strategy.strategy.energy_curve import FIT_GROUP, read_fit
+from fe_strategy.study import store as results
 
 GEN2 = (2.717, -20.53, 64.13, -97.43, 139.6)  # eq. 54a
 SPEC = {"power_limit_kw": 200.0, "delta_t_cap_k": None, "soc0": 1.0, "t_batt0_c": 25.0, "t_ambient_c": 25.0,

@@ -5,6 +5,7 @@ and solves a shipped circuit without the source tree."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -20,8 +21,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("wheel")
-    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(out), str(REPO)],
+    # Built from a copy of the tree, so the build leaves nothing in the work tree.
+    out, source = tmp_path_factory.mktemp("wheel"), tmp_path_factory.mktemp("source") / "fe-strategy"
+    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(".venv", ".git", "results", "build", "*.egg-info",
+                                                                 "__pycache__", ".pytest_cache", ".ruff_cache"))
+    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(out), str(source)],
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     (path,) = out.glob("fe_strategy-*.whl")

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from fe_strategy.analysis.sectors import corner_boundaries, lift_points, sector_sheet
+from fe_strategy.data.track import load_track
 from fe_strategy.errors import UserError
+from fe_strategy.ocp.conditions import LapConditions
 from fe_strategy.ocp.mesh import Mesh
-from fe_strategy.ocp.problem import LapConditions
-from fe_strategy.track import load_track
+from fe_strategy.report.sectors import corner_boundaries, lift_points, sector_sheet
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def _solution(track, cap=None, intervals=60):
 
 
 def _car():
-    from fe_strategy.cars import load_car
+    from fe_strategy.data.cars import load_car
 
     return load_car("gen2")
 

@@ -1,7 +1,7 @@
 """`fe-strategy batch DIR`: every study of a folder in order, then the paper report (commands only).
 
-The logic is in fe_strategy.batch (running the studies, the energy fits) and fe_strategy.analysis.report
-(the report and its figures).
+The logic is in fe_strategy.report.reproduce (the batch: fe_strategy.study.batch runs the studies, then the
+energy fits and the report, fe_strategy.report.paper).
 """
 
 from __future__ import annotations
@@ -15,12 +15,13 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from fe_strategy.batch import DEFAULT_OUT_DIR, BatchReporter
-from fe_strategy.cli import app
+from fe_strategy.cli.app import app
 from fe_strategy.cli.solve import _console, _whole_number, case_line
+from fe_strategy.report.reproduce import PaperBatchReporter
+from fe_strategy.study.batch import DEFAULT_OUT_DIR
 
 
-class _RichBatchReporter(BatchReporter):
+class _RichBatchReporter(PaperBatchReporter):
     """One progress bar over every case of the batch (reused cases count as done at once), the study and
     case being solved, the last result, elapsed time; one line per finished case (also in logs)."""
 
@@ -30,6 +31,7 @@ class _RichBatchReporter(BatchReporter):
         self.task = None
         self.current = ""
         self.t0 = time.perf_counter()
+        self.fit_notes: dict[str, str] = {}     # study name -> its fit, for the study's last line
 
     def _print(self, line: str) -> None:
         (self.progress.console if self.progress is not None else self.console).print(line)
@@ -59,12 +61,14 @@ class _RichBatchReporter(BatchReporter):
             self.progress.update(self.task, advance=1, description=escape(study.name),
                                  last=escape(f"last: {summary.case_id} {summary.status}"))
 
+    def study_fitted(self, result, fitted) -> None:
+        if fitted.fit is not None:
+            self.fit_notes[result.name] = f"; fit {fitted.fit.curve.format()}"
+        elif fitted.error:
+            self.fit_notes[result.name] = f"; [red]fit failed[/red]: {escape(fitted.error)}"
+
     def study_end(self, result) -> None:
-        fit = ""
-        if result.fit is not None:
-            fit = f"; fit {result.fit.curve.format()}"
-        elif result.fit_error:
-            fit = f"; [red]fit failed[/red]: {escape(result.fit_error)}"
+        fit = self.fit_notes.pop(result.name, "")
         self._print(f"  {escape(result.name)} done in {result.wall_s:.1f} s{fit}")
 
     def batch_end(self, batch) -> None:
@@ -100,25 +104,25 @@ def batch(
 ) -> None:
     """Run every study of DIR (reusing solved cases), fit the energy sweeps, write the paper report; exit 1
     if any case is not a result."""
-    from fe_strategy.batch import run_batch
+    from fe_strategy.report.reproduce import run_paper_batch
 
     n_workers = _whole_number(workers, "--workers", 1, 256)
     k = _whole_number(mesh_intervals, "--mesh-intervals", 8, 20000)
     reporter = _RichBatchReporter(_console(stderr=True))
     try:
-        run = run_batch(directory, out_dir, mesh_intervals=k, workers=n_workers, force=force, reporter=reporter,
-                        figures=not no_figures)
+        run = run_paper_batch(directory, out_dir, mesh_intervals=k, workers=n_workers, force=force,
+                              reporter=reporter, figures=not no_figures)
     except KeyboardInterrupt:
         print(f"interrupted: the cases finished so far are stored in {out_dir}; run the same command again to "
               "resume", file=sys.stderr)
         raise typer.Exit(130) from None
     console = _console()
-    console.print(_table(run))
+    console.print(_table(run.batch))
     for note in run.report_notes:
         console.print(f"note: {escape(note)}")
     if run.report_path is not None:
         console.print(f"wrote {escape(str(run.report_path))} and {len(run.figures)} figures; batch wall time "
-                      f"{run.wall_s:.1f} s")
+                      f"{run.batch.wall_s:.1f} s")
     for name, s in run.failed:
         print(f"{name}: case {s.case_id} {s.status}: {s.ipopt_status + ': ' if s.ipopt_status else ''}{s.message}",
               file=sys.stderr)

@@ -1,7 +1,7 @@
 """`fe-strategy solve | show | plot | export`: studies of lap solves and their results file (no logic here).
 
-The logic is in fe_strategy.runner (solving), fe_strategy.results (the HDF5 file), fe_strategy.plots.lap
-(figures) and fe_strategy.analysis.sectors (the sector sheet).
+The logic is in fe_strategy.study.runner (solving), fe_strategy.study.store (the HDF5 file), fe_strategy.report.figures
+(figures) and fe_strategy.report.sectors (the sector sheet).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from fe_strategy.cli import app
+from fe_strategy.cli.app import app
 from fe_strategy.errors import UserError
 
 
@@ -155,7 +155,7 @@ def solve(
                                        "is then results/<name>_k<K>.h5)."),
 ) -> None:
     """Solve every case of a study, resuming where a previous run stopped; exit 1 if any case failed."""
-    from fe_strategy.runner import run_study
+    from fe_strategy.study.runner import run_study
 
     n_workers = _whole_number(workers, "--workers", 1, 256)
     k = _whole_number(mesh_intervals, "--mesh-intervals", 8, 20000)
@@ -222,7 +222,7 @@ def show(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ) -> None:
     """The case table of a results file, one case's details, or its sector sheet (--sectors [N])."""
-    from fe_strategy import results
+    from fe_strategy.study import store as results
 
     if n_sectors and not sectors:
         raise UserError(f"show: unexpected argument(s) {' '.join(n_sectors)}; a number of sectors goes after "
@@ -230,7 +230,7 @@ def show(
     if n_sectors and len(n_sectors) > 1:
         raise UserError(f"--sectors: {' '.join(n_sectors)}: give one number of sectors")
     if sectors:
-        from fe_strategy.analysis.sectors import MAX_SECTORS, sheet_from_file
+        from fe_strategy.report.sectors import MAX_SECTORS, sheet_from_file
 
         if case is None:
             raise UserError("--sectors: give the case with --case ID")
@@ -263,8 +263,7 @@ def plot(
 ) -> None:
     """Figures of the solved laps, cases overlaid: map, speed, torques, thermal, G-G, energy, time delta; and
     the energy fit (points, curve, residuals) when the file holds one (`fe-strategy sweep energy`)."""
-    from fe_strategy.plots.fit import plot_fit
-    from fe_strategy.plots.lap import plot_results
+    from fe_strategy.report.figures import plot_fit, plot_results
 
     report = plot_results(file, list(cases) if cases else None, output)
     for cid, why in report.skipped:
@@ -282,7 +281,7 @@ def export(
 ) -> None:
     """Every channel of a case against distance and time as CSV (units in the header), for MoTeC i2 or a
     spreadsheet."""
-    from fe_strategy.results import export_csv
+    from fe_strategy.study.store import export_csv
 
     path, rows, cols = export_csv(file, case, output)
     typer.echo(f"wrote {path} ({rows} rows, {cols} columns)")

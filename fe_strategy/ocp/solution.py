@@ -8,6 +8,7 @@ from enum import StrEnum
 import numpy as np
 
 from fe_strategy.ocp.ipopt import OK_STATUSES, USER_STOP
+from fe_strategy.ocp.lap_metrics import TORQUE_TOL_NM, LapMetrics
 from fe_strategy.ocp.variables import channel_units
 
 # Channels computed from the model's outputs at the nodes (the variables' own channels and units are
@@ -102,7 +103,7 @@ class SolveStats:
 
 
 @dataclass
-class LapSolution:
+class LapSolution(LapMetrics):
     stats: SolveStats
     channels: dict[str, np.ndarray]
     conditions: dict
@@ -173,7 +174,7 @@ class LapSolution:
         heat = self.channels["q_irr"] + self.channels["q_rev"]
         return self.integrate_t(np.where(self.channels["power_ress"] < 0, heat, 0.0)) / 1e3
 
-    def lift_and_coast_m(self, torque_tol_nm: float = 5.0) -> float:
+    def lift_and_coast_m(self, torque_tol_nm: float = TORQUE_TOL_NM) -> float:
         """Distance with zero drive torque and zero brake-pedal torque (regen paddle allowed)."""
         c = self.channels
         coast = (c["torque_drive"] <= torque_tol_nm) & (c["torque_brake"] >= -torque_tol_nm)

@@ -2,22 +2,19 @@
 
 ``fit_figure(fitted)`` draws the binding points (filled) and the caps that did not bind (hollow, at the
 energy the car used), the polynomial over its fitted domain, the unconstrained lap time above it
-(dashed), and the residuals of the fitted points underneath.  ``plot_fit(path, out_dir)`` writes
-``<stem>_energy_fit.png`` when the results file holds ``/fits/energy``.
+(dashed), and the residuals of the fitted points underneath.  Reading the fit from a results file and
+writing the PNG is ``fe_strategy.report.figures.plot_fit``.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from fe_strategy.errors import UserError
-from fe_strategy.plots.lap import DPI, _figure, _grid
+from fe_strategy.plots.lap import _figure, _grid
 
 
 def fit_figure(fitted, title: str = ""):
-    """Figure of a ``fe_strategy.analysis.fit_store.FileFit``."""
+    """Figure of a ``fe_strategy.strategy.curve_store.FileFit``."""
     curve = fitted.curve
     lo, hi = curve.domain_kwh
     fig = _figure(7.5, 6.0)
@@ -56,23 +53,3 @@ def fit_figure(fitted, title: str = ""):
     _grid(top)
     _grid(bottom)
     return fig
-
-
-def plot_fit(results_path, out_dir) -> Path | None:
-    """Write the fit figure of a results file into ``out_dir``; None when the file has no fit."""
-    from fe_strategy.analysis.fit_store import read_stored_fit
-
-    fitted = read_stored_fit(results_path)
-    if fitted is None:
-        return None
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{out_dir}: cannot create the folder ({exc.strerror})") from None
-    path = out_dir / f"{Path(results_path).stem}_energy_fit.png"
-    try:
-        fit_figure(fitted).savefig(path, dpi=DPI)
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write the figure ({exc.strerror})") from None
-    return path

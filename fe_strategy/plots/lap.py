@@ -8,21 +8,19 @@
 * ``energy``: cumulative RESS energy out while driving and regenerated, and the net energy (fig. 22);
 * ``time_delta``: time difference to the first case against distance (interpolated on s).
 
-``plot_results(path, case_ids, out_dir)`` writes them all as PNGs and says which cases it skipped
-(failed or infeasible cases are not results and are never drawn).
+Each takes the cases as ``PlotCase`` objects (a solved lap with its spec and colour) and the track or None,
+and returns the figure; ``BUILDERS`` names them.  Reading a results file and writing the PNGs is
+``fe_strategy.report.figures.plot_results``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
-
-from fe_strategy.errors import UserError
 
 FIGURES = ("map", "speed", "torques", "thermal", "gg", "energy", "time_delta")
 G = 9.81
@@ -56,12 +54,6 @@ class PlotCase:
     @property
     def ch(self) -> dict:
         return self.solution.channels
-
-
-@dataclass
-class PlotReport:
-    written: list[Path]
-    skipped: list[tuple[str, str]]      # (case id, why)
 
 
 def _figure(width: float, height: float) -> Figure:
@@ -299,68 +291,3 @@ def time_delta_figure(cases: list[PlotCase], track=None) -> Figure:
 
 BUILDERS = {"map": map_figure, "speed": speed_figure, "torques": torques_figure, "thermal": thermal_figure,
             "gg": gg_figure, "energy": energy_figure, "time_delta": time_delta_figure}
-
-
-# ---------------------------------------------------------------------------------------------- files
-
-
-def _load_track(spec: dict):
-    """The case's track for edges and corner numbers, or None when it cannot be loaded (lines only)."""
-    track = spec.get("track")
-    ref = track.get("ref") if isinstance(track, dict) else None
-    if not ref:
-        return None
-    from fe_strategy.track import load_track
-
-    try:
-        return load_track(ref)
-    except UserError:
-        return None
-
-
-def load_cases(results_path, case_ids: list[str] | None = None) -> tuple[list[PlotCase], list[tuple[str, str]]]:
-    """The cases to draw (results only) and the ones skipped with why."""
-    from fe_strategy import results
-
-    summaries = results.read_summaries(results_path, case_ids if case_ids else None)
-    cases, skipped = [], []
-    for summ in summaries:
-        if not summ.ok:
-            skipped.append((summ.case_id, f"{summ.status}: {summ.message}"))
-            continue
-        if not summ.has_trajectory:
-            skipped.append((summ.case_id, "no trajectory stored"))
-            continue
-        sol = results.load_solution(results_path, summ.case_id)
-        colour = COLOURS[len(cases) % len(COLOURS)]
-        cases.append(PlotCase(summ.case_id, sol, summ.spec, colour))
-    return cases, skipped
-
-
-def plot_results(results_path, case_ids: list[str] | None, out_dir, figures: tuple[str, ...] = FIGURES) -> PlotReport:
-    """Write every figure for the chosen cases (all results when ``case_ids`` is empty) as PNGs."""
-    cases, skipped = load_cases(results_path, case_ids)
-    if not cases:
-        why = "; ".join(f"{cid} ({reason})" for cid, reason in skipped) or "no cases"
-        raise UserError(f"{results_path}: nothing to plot: no case is a result ({why})")
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{out_dir}: cannot create the folder ({exc.strerror})") from None
-    if out_dir.exists() and not out_dir.is_dir():
-        raise UserError(f"{out_dir}: not a folder; give -o DIR")
-    track = _load_track(cases[0].spec)
-    if track is not None and abs(float(track.length_m) - float(cases[0].ch["s"][-1])) > 1e-3 * track.length_m:
-        track = None  # the circuit file changed since the solve: draw the stored lines only
-    stem = Path(results_path).stem
-    written = []
-    for name in figures:
-        fig = BUILDERS[name](cases, track)
-        path = out_dir / f"{stem}_{name}.png"
-        try:
-            fig.savefig(path, dpi=DPI)
-        except OSError as exc:
-            raise UserError(f"{path}: cannot write the figure ({exc.strerror})") from None
-        written.append(path)
-    return PlotReport(written, skipped)

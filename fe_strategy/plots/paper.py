@@ -1,4 +1,4 @@
-"""Figures of the paper report that are not lap figures (fe_strategy.analysis.report).
+"""Figures of the paper report that are not lap figures (drawn for fe_strategy.report.paper_figures).
 
 * ``channel_figure``: one channel against distance, cases overlaid (fig. 13, the RESS current);
 * ``xy_figure``: points and lines of one quantity against another (fig. 8b, fig. 16), with the paper's

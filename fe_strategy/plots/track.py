@@ -8,8 +8,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from fe_strategy.data.track import CORNER_CURVATURE_PER_M, Track
 from fe_strategy.errors import UserError
-from fe_strategy.track import CORNER_CURVATURE_PER_M, Track
 
 LEFT_COLOUR, RIGHT_COLOUR = "#1f77b4", "#d62728"
 

@@ -25,9 +25,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from fe_strategy.errors import UserError
+from fe_strategy.ocp.lap_metrics import TORQUE_TOL_NM  # torques below it count as zero
 
-# Drive and brake-pedal torques below this count as zero, N m (the same as LapSolution.lift_and_coast_m).
-TORQUE_TOL_NM = 5.0
 MAX_SECTORS = 1000
 KWH_J = 3.6e6
 
@@ -199,7 +198,7 @@ def sector_sheet(solution, track=None, n_sectors: int | None = None, case_id: st
 
 def sheet_from_file(results_path, case_id: str, n_sectors: int | None = None) -> SectorSheet:
     """The sector sheet of a stored case (the track is reloaded from the case's spec for the corners)."""
-    from fe_strategy import results
+    from fe_strategy.study import store as results
 
     summ = results.read_summary(results_path, case_id)
     if not summ.ok:
@@ -209,7 +208,7 @@ def sheet_from_file(results_path, case_id: str, n_sectors: int | None = None) ->
     track = None
     ref = (summ.spec.get("track") or {}).get("ref") if isinstance(summ.spec.get("track"), dict) else None
     if ref:
-        from fe_strategy.track import load_track
+        from fe_strategy.data.track import load_track
 
         try:
             track = load_track(ref)

@@ -1,19 +1,16 @@
-"""Batch runs: every study of a folder in order, one results file each, then the side-by-side report.
+"""Batch runs: every study of a folder in order, one results file each.
 
-    batch = run_batch("studies/paper/")              # results/paper/<study>.h5, report.md, figures/
-    batch.exit_code                                   # 0: every case a result; 1: a case (or a fit) failed
+    batch = run_batch("studies/paper/")              # results/paper/<study>.h5
+    batch.exit_code                                   # 0: every case a result; 1: a case failed
 
 * The studies are the folder's ``*.toml`` files in file-name order (``sec4.1_...`` before ``sec4.2_...``).
   Every one is read and resolved before anything is solved, so a bad file stops the batch at once (one
   line naming the file and the field, exit code 2).
-* Each study is solved with ``fe_strategy.runner.run_study`` into ``OUT_DIR/<study name>.h5``
+* Each study is solved with ``fe_strategy.study.runner.run_study`` into ``OUT_DIR/<study name>.h5``
   (``_k<K>`` with ``mesh_intervals=K``): cases already stored with the same spec hash are reused, so an
   interrupted batch resumes where it stopped.
-* A study whose ``[grid]`` is exactly ``energy_cap_kwh`` is an energy sweep: after its solves the batch
-  fits the lap-time curve (eq. 54a) through the grid cases and stores it under ``/fits/energy``
-  (``fe_strategy.analysis.fit_store``), as ``fe-strategy sweep energy`` does.
-* Then ``fe_strategy.analysis.report`` writes ``OUT_DIR/report.md`` (``report_k<K>.md``) and the
-  figures (``figures/``, ``figures_k<K>/``).
+* ``after_study`` runs on each study's result inside its wall time, ``after_batch`` on the batch before its
+  end is reported: ``fe_strategy.report.reproduce`` fits the energy sweeps and writes the paper report there.
 * ``BatchReporter`` receives the progress of the whole batch (the CLI shows one progress bar).
 """
 
@@ -22,13 +19,13 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from fe_strategy.errors import UserError
-from fe_strategy.runner import Reporter, StudyRun, run_study
-from fe_strategy.spec import ResolvedStudy, expand_cases, load_study, resolve_study
+from fe_strategy.study.runner import Reporter, StudyRun, run_study
+from fe_strategy.study.spec import ResolvedStudy, expand_cases, load_study, resolve_study
 
 __all__ = ["BatchReporter", "BatchRun", "StudyResult", "energy_grid_ids", "find_studies", "load_batch", "run_batch"]
 
@@ -37,16 +34,13 @@ DEFAULT_OUT_DIR = Path("results/paper")
 
 @dataclass
 class StudyResult:
-    """One study of a batch: what was solved, what was reused, its energy fit and its wall time."""
+    """One study of a batch: what was solved, what was reused and its wall time."""
 
     study_path: Path
     study: ResolvedStudy
     out: Path                                   # its results file
     run: StudyRun | None = None
     wall_s: float = 0.0
-    fit: Any = None                             # fe_strategy.analysis.fit_store.FileFit (energy sweeps)
-    fit_error: str | None = None
-    fit_case_ids: list[str] = field(default_factory=list)
 
     @property
     def name(self) -> str:
@@ -88,9 +82,6 @@ class BatchRun:
     mesh_intervals: int | None = None
     workers: int = 1
     wall_s: float = 0.0
-    report_path: Path | None = None
-    figures: list[Path] = field(default_factory=list)
-    report_notes: list[str] = field(default_factory=list)   # figures or numbers the report could not make
 
     @property
     def failed(self) -> list[tuple[str, Any]]:
@@ -98,12 +89,8 @@ class BatchRun:
         return [(r.name, s) for r in self.studies for s in r.failed]
 
     @property
-    def fit_errors(self) -> list[tuple[str, str]]:
-        return [(r.name, r.fit_error) for r in self.studies if r.fit_error]
-
-    @property
     def exit_code(self) -> int:
-        return 1 if self.failed or self.fit_errors else 0
+        return 1 if self.failed else 0
 
 
 class BatchReporter:
@@ -198,29 +185,16 @@ def _subset(study: ResolvedStudy, keep: list[str] | None) -> ResolvedStudy:
     return dataclasses.replace(study, cases=[c for c in study.cases if c.case_id in keep])
 
 
-def _fit(result: StudyResult) -> None:
-    from fe_strategy.analysis import fit_store
-
-    present = {c.case_id for c in result.study.cases}
-    ids = [c for c in energy_grid_ids(result.study) if c in present]
-    if not ids:
-        return
-    result.fit_case_ids = ids
-    try:
-        result.fit = fit_store.fit_file(result.out, case_ids=ids)
-        fit_store.store_fit(result.out, result.fit)
-    except UserError as exc:
-        result.fit, result.fit_error = None, str(exc)
-
-
 def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, mesh_intervals: int | None = None,
               workers: int = 1, force: bool = False, problem_factory: Callable[..., Any] | None = None,
-              reporter: BatchReporter | None = None, report: bool = True, figures: bool = True,
-              only: dict[str, list[str]] | None = None) -> BatchRun:
-    """Solve every study of ``directory`` in order (resuming), fit the energy sweeps, write the report.
+              reporter: BatchReporter | None = None, only: dict[str, list[str]] | None = None,
+              after_study: Callable[[StudyResult], None] | None = None,
+              after_batch: Callable[[BatchRun], None] | None = None) -> BatchRun:
+    """Solve every study of ``directory`` in order (resuming).
 
-    ``report=False``: no report; ``figures=False``: the report without its figures.
-    ``only``: study name -> the case ids to keep of it (quick checks; the other studies run whole)."""
+    ``only``: study name -> the case ids to keep of it (quick checks; the other studies run whole).
+    ``after_study(result)``: after each study's solves, counted in its wall time, before
+    ``reporter.study_end``; ``after_batch(batch)``: after the last study, before ``reporter.batch_end``."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise UserError(f"--workers: {workers!r} is not allowed; give a whole number >= 1")
     t_batch = time.perf_counter()
@@ -235,7 +209,7 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
         raise UserError(f"--out-dir {out_dir}: cannot create the folder ({exc.strerror})") from None
     if not out_dir.is_dir():
         raise UserError(f"--out-dir {out_dir}: not a folder")
-    from fe_strategy import results
+    from fe_strategy.study import store as results
 
     for out in outs:
         results.check_results_file(out, must_exist=False)  # a foreign file: stop before solving anything
@@ -248,16 +222,14 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
             t0 = time.perf_counter()
             result.run = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
                                    reporter=_StudyReporter(reporter, study))
-            _fit(result)
+            if after_study is not None:
+                after_study(result)
             result.wall_s = time.perf_counter() - t0
             batch.studies.append(result)
             reporter.study_end(result)
-        batch.wall_s = time.perf_counter() - t_batch   # solves and fits (what the report states)
-        if report:
-            from fe_strategy.analysis.report import write_report
-
-            written = write_report(batch, figures=figures)
-            batch.report_path, batch.figures, batch.report_notes = written.path, written.figures, written.notes
+        batch.wall_s = time.perf_counter() - t_batch
+        if after_batch is not None:
+            after_batch(batch)
     finally:
         reporter.batch_end(batch)
     return batch
