@@ -167,3 +167,48 @@ def test_read_fit_errors_name_the_file(tmp_path):
         read_fit(empty)
     with pytest.raises(UserError, match="no such file"):
         read_fit(tmp_path / "missing.h5")
+
+
+# -- the monotone fit (more energy never makes the best lap slower) -------------------------------------
+
+# Lap times of the README's 10-cap Marrakesh sweep: their free quartic has its minimum inside the domain.
+MARRAKESH_CAPS = np.array([1.2, 1.3, 1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0, 2.1])
+MARRAKESH_LAPS = np.array([76.618, 75.507, 74.972, 74.648, 74.407, 74.221, 74.086, 73.990, 73.921, 73.867])
+
+
+def _rises_somewhere(coefficients, domain) -> bool:
+    e = np.linspace(*domain, 5001)   # much finer than the constraint's samples
+    return bool(np.max(np.diff(np.polyval(coefficients, e))) > 1e-9)
+
+
+def test_the_fit_is_non_increasing_on_data_with_a_bump_and_the_free_fit_is_not():
+    laps = MARRAKESH_LAPS.copy()
+    laps[-1] += 0.08                  # a lap 0.08 s slow at the top cap: a local optimum
+    free = fit_energy_curve(MARRAKESH_CAPS, MARRAKESH_CAPS, laps, monotone=False).curve
+    fitted = fit_energy_curve(MARRAKESH_CAPS, MARRAKESH_CAPS, laps).curve
+    assert _rises_somewhere(free.coefficients, free.domain_kwh)       # the bump bends the free quartic up
+    assert not _rises_somewhere(fitted.coefficients, fitted.domain_kwh) and fitted.is_decreasing()
+    # The constrained fit is the least-squares one under the constraint: no better than the free fit, and
+    # not much worse (the bump is 0.08 s); both rmse are reported.
+    assert fitted.free_rmse_s == pytest.approx(free.rmse_s, rel=1e-9)
+    assert free.rmse_s < fitted.rmse_s < free.rmse_s + 0.08
+    # It still follows the data: every binding point within 0.1 s.
+    assert np.max(np.abs(np.polyval(fitted.coefficients, MARRAKESH_CAPS) - laps)) < 0.1
+
+
+def test_the_monotone_fit_is_the_free_fit_on_monotone_data():
+    cap, used, lap = _sweep()
+    free = fit_energy_curve(cap, used, lap, monotone=False).curve
+    fitted = fit_energy_curve(cap, used, lap).curve
+    assert fitted.coefficients == free.coefficients and fitted.free_rmse_s is None
+
+
+def test_the_monotone_fit_is_stored_with_both_rmse(tmp_path):
+    laps = MARRAKESH_LAPS.copy()
+    laps[-1] += 0.08
+    curve = fit_energy_curve(MARRAKESH_CAPS, MARRAKESH_CAPS, laps).curve
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        write_fit(f, curve)
+    back = read_fit(tmp_path / "f.h5")
+    assert back.free_rmse_s == pytest.approx(curve.free_rmse_s) and back.coefficients == pytest.approx(
+        curve.coefficients)

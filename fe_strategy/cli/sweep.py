@@ -123,6 +123,11 @@ def _fit_lines(fitted, where: str) -> list[str]:
     lines = [f"energy fit (eq. 54a, degree {curve.degree}, {curve.n_points} points) in {where}:",
              f"  {curve.format()}",
              f"  domain {lo:g}-{hi:g} kWh per lap (the binding caps), rmse {_fmt(curve.rmse_s, '.4f')} s"]
+    if curve.free_rmse_s is not None:
+        lines.append(f"  constrained non-increasing on the domain: the unconstrained fit (rmse "
+                     f"{_fmt(curve.free_rmse_s, '.4f')} s) rises with energy somewhere in it")
+    else:
+        lines.append("  the unconstrained fit is non-increasing on the domain (no constraint needed)")
     point = curve.unconstrained_point()
     if point is not None:
         lines.append(f"  above the domain: the unconstrained lap, {point[0]:.3f} s at {point[1]:.3f} kWh")

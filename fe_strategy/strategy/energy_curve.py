@@ -16,7 +16,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import brentq
+from scipy.optimize import brentq, minimize
 
 from fe_strategy.errors import UserError
 from fe_strategy.ocp.conditions import BINDING_TOL_REL, CONDITION_INFO
@@ -26,6 +26,9 @@ FIT_GROUP = "fits/energy"
 
 #: Energies this close to a domain end count as on it: sums like 34 * (51 / 34) round off.
 EDGE_TOL_KWH = 1e-9
+
+#: The constrained fit keeps t'(E) <= 0 at this many evenly spaced energies of its domain.
+MONOTONE_SAMPLES = 201
 
 #: A cap is binding unless the car used clearly less than it (the one declaration: ocp.conditions).
 DEFAULT_BINDING_TOL_KWH = CONDITION_INFO["energy_cap_kwh"].binding_tol
@@ -64,6 +67,9 @@ class EnergyCurve:
     rmse_s: float | None = None
     n_points: int = 0
     source: str = field(default="energy curve", compare=False)
+    #: The unconstrained least-squares fit's rmse when the curve is the monotone (constrained) fit
+    #: instead; None when the unconstrained fit was already non-increasing on the domain.
+    free_rmse_s: float | None = None
 
     def __post_init__(self) -> None:
         src = self.source
@@ -83,7 +89,7 @@ class EnergyCurve:
             raise UserError(f"{src}: domain {lo:g},{hi:g} kWh is empty or reversed; give LO,HI with LO < HI")
         object.__setattr__(self, "coefficients", coefficients)
         object.__setattr__(self, "domain_kwh", (lo, hi))
-        for name in ("unconstrained_lap_s", "unconstrained_energy_kwh", "rmse_s"):
+        for name in ("unconstrained_lap_s", "unconstrained_energy_kwh", "rmse_s", "free_rmse_s"):
             value = getattr(self, name)
             if value is not None:
                 value = float(value)
@@ -184,9 +190,10 @@ class EnergyCurve:
         return t_min, e_min, t_max, e_max
 
     def is_decreasing(self) -> bool:
-        """True when the lap time never rises with energy anywhere in the domain."""
+        """True when the lap time never rises with energy anywhere in the domain (by more than 1 ns: the
+        monotone fit's slope may touch zero, and a double root leaves rounding)."""
         lo, hi = self.domain_kwh
-        return all(self.polynomial_s(b) <= self.polynomial_s(a) for a, b in self._pieces(lo, hi))
+        return all(self.polynomial_s(b) <= self.polynomial_s(a) + 1e-9 for a, b in self._pieces(lo, hi))
 
     def first_energy_in_band(
         self, band_lo_s: float, band_hi_s: float, lo_kwh: float | None = None, hi_kwh: float | None = None
@@ -245,6 +252,8 @@ class EnergyCurve:
             "unconstrained_lap_s": self.unconstrained_lap_s,
             "unconstrained_energy_kwh": self.unconstrained_energy_kwh,
             "rmse_s": self.rmse_s,
+            "free_rmse_s": self.free_rmse_s,
+            "monotone_constrained": self.free_rmse_s is not None,
             "n_points": self.n_points,
             "degree": self.degree,
         }
@@ -285,12 +294,19 @@ def fit_energy_curve(
     binding_tol_kwh: float = DEFAULT_BINDING_TOL_KWH,
     binding_tol_rel: float = DEFAULT_BINDING_TOL_REL,
     source: str = "fit",
+    monotone: bool = True,
 ) -> FitResult:
     """Least-squares polynomial ``t_lap(E_p)`` through the binding sweep points (eq. 54a).
 
     Points whose energy used is below the cap by more than both tolerances did not feel the cap and are
     excluded.  The fit is in the energy actually used (equal to the cap where it binds); the domain is
     the range of the binding caps.  The fastest non-binding point, if any, gives the unconstrained lap.
+
+    ``monotone``: more energy never makes the best lap slower (a lap under a tighter cap is feasible
+    under the looser one), so where the unconstrained fit rises somewhere on the domain the curve is the
+    least-squares fit with t'(E) <= 0 at ``MONOTONE_SAMPLES`` energies of the domain instead (its
+    ``free_rmse_s`` keeps the unconstrained fit's rmse).  On data it already fits non-increasing, the
+    unconstrained fit is returned unchanged.
     """
     cap = np.asarray(energy_cap_kwh, dtype=float).ravel()
     used = np.asarray(energy_used_kwh, dtype=float).ravel()
@@ -319,10 +335,12 @@ def fit_energy_curve(
             "(add caps below the car's unconstrained energy)"
         )
     x, y = used[binding], lap[binding]
-    # Polynomial.fit scales the abscissa to [-1, 1] first, which keeps the normal equations well conditioned.
-    ascending = np.polynomial.Polynomial.fit(x, y, degree).convert().coef
-    coefficients = np.zeros(degree + 1)
-    coefficients[degree + 1 - ascending.size :] = ascending[::-1]
+    domain = (float(np.min(cap[binding])), float(np.max(cap[binding])))
+    coefficients = _least_squares(x, y, degree)
+    free_rmse = None
+    if monotone and np.max(_slope_on(coefficients, domain)) > 0.0:
+        free_rmse = float(np.sqrt(np.mean((y - np.polyval(coefficients, x)) ** 2)))
+        coefficients = _least_squares_non_increasing(x, y, degree, domain, source)
     residual = np.full(cap.shape, np.nan)
     residual[binding] = y - np.polyval(coefficients, x)
     rmse = float(np.sqrt(np.mean(residual[binding] ** 2)))
@@ -333,14 +351,59 @@ def fit_energy_curve(
         t_u, e_u = float(lap[fastest]), float(used[fastest])
     curve = EnergyCurve(
         coefficients=tuple(coefficients),
-        domain_kwh=(float(np.min(cap[binding])), float(np.max(cap[binding]))),
+        domain_kwh=domain,
         unconstrained_lap_s=t_u,
         unconstrained_energy_kwh=e_u,
         rmse_s=rmse,
         n_points=n_binding,
         source=source,
+        free_rmse_s=free_rmse,
     )
     return FitResult(curve, cap, used, lap, binding, residual)
+
+
+def _least_squares(x: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
+    """The unconstrained least-squares polynomial, highest power first."""
+    # Polynomial.fit scales the abscissa to [-1, 1] first, which keeps the normal equations well conditioned.
+    ascending = np.polynomial.Polynomial.fit(x, y, degree).convert().coef
+    coefficients = np.zeros(degree + 1)
+    coefficients[degree + 1 - ascending.size :] = ascending[::-1]
+    return coefficients
+
+
+def _slope_on(coefficients: np.ndarray, domain: tuple[float, float]) -> np.ndarray:
+    """t'(E) at MONOTONE_SAMPLES energies of the domain, s/kWh."""
+    return np.polyval(np.polyder(coefficients), np.linspace(*domain, MONOTONE_SAMPLES))
+
+
+def _least_squares_non_increasing(x: np.ndarray, y: np.ndarray, degree: int, domain: tuple[float, float],
+                                  source: str) -> np.ndarray:
+    """Least squares with t'(E) <= 0 at MONOTONE_SAMPLES energies of the domain (a small QP, by SLSQP),
+    highest power first.  The basis is powers of u = (E - mid) / half, u in [-1, 1], for conditioning."""
+    mid, half = 0.5 * (domain[0] + domain[1]), 0.5 * (domain[1] - domain[0])
+    vander = np.vander((x - mid) / half, degree + 1, increasing=True)
+    grid = np.linspace(-1.0, 1.0, MONOTONE_SAMPLES)
+    slope = np.zeros((grid.size, degree + 1))
+    for k in range(1, degree + 1):
+        slope[:, k] = k * grid ** (k - 1)
+    scale = max(float(np.std(y)), 1e-3)
+    target = (y - np.mean(y)) / scale
+
+    def cost(c):
+        r = vander @ c - target
+        return 0.5 * float(r @ r), vander.T @ r
+
+    start = np.zeros(degree + 1)     # a constant: feasible
+    res = minimize(cost, start, jac=True, method="SLSQP",
+                   constraints=[{"type": "ineq", "fun": lambda c: -slope @ c, "jac": lambda c: -slope}],
+                   options={"maxiter": 1000, "ftol": 1e-15})
+    if not res.success or np.max(slope @ res.x) > 1e-9:
+        raise UserError(f"{source}: the monotone energy-curve fit did not converge ({res.message})")
+    in_u = np.polynomial.Polynomial(res.x * scale + np.eye(degree + 1)[0] * np.mean(y))
+    in_e = in_u(np.polynomial.Polynomial([-mid / half, 1.0 / half])).coef
+    coefficients = np.zeros(degree + 1)
+    coefficients[degree + 1 - in_e.size :] = in_e[::-1]
+    return coefficients
 
 
 # -- HDF5 ---------------------------------------------------------------------------------------------
@@ -363,6 +426,7 @@ def write_fit(h5group, curve: EnergyCurve):
         "unconstrained_lap_s": _nan_if_none(curve.unconstrained_lap_s),
         "unconstrained_energy_kwh": _nan_if_none(curve.unconstrained_energy_kwh),
         "rmse_s": _nan_if_none(curve.rmse_s),
+        "free_rmse_s": _nan_if_none(curve.free_rmse_s),
         "n_points": np.int64(curve.n_points),
         "degree": np.int64(curve.degree),
     }
@@ -395,6 +459,7 @@ def _curve_from_group(group, filename: str) -> EnergyCurve:
         rmse_s=attr("rmse_s"),
         n_points=int(attr("n_points") or 0),
         source=where,
+        free_rmse_s=attr("free_rmse_s"),
     )
 
 
