@@ -57,11 +57,11 @@ class Timer(Reporter):
         self.points: list[dict] = []
         self.polish: list[dict] = []
 
-    def polish_started(self, case_id, warm_start_from) -> None:
+    def resolve_started(self, case_id, warm_start_from, kind) -> None:
         self.started[case_id] = time.perf_counter()
-        self.polish.append({"case_id": case_id, "from": warm_start_from})
+        self.polish.append({"case_id": case_id, "from": warm_start_from, "kind": kind})
 
-    def case_polished(self, case_id, lap_time_s, previous_lap_time_s, improved) -> None:
+    def case_resolved(self, case_id, lap_time_s, previous_lap_time_s, improved, kind, warm_start_from) -> None:
         entry = next(p for p in reversed(self.polish) if p["case_id"] == case_id)
         entry.update(wall_s=round(time.perf_counter() - self.started[case_id], 3),
                      lap_time_s=None if lap_time_s is None else round(lap_time_s, 4),

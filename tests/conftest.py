@@ -211,7 +211,7 @@ class FakeLapProblem:
         self.phases = list(phases or [])
         type(self).builds += 1
 
-    def solve(self, conditions, warm_start=None, cold_fallback=True):
+    def solve(self, conditions, warm_start=None, cold_fallback=True, any_power_limit=False):
         cls = type(self)
         cls.calls.append((conditions, None if warm_start is None else warm_start.conditions))
         if cls.interrupt_at is not None and len(cls.calls) >= cls.interrupt_at:
@@ -250,6 +250,13 @@ class FakeLapProblem:
             if verdict:
                 ipopt = verdict[2] if len(verdict) > 2 else "Maximum_Iterations_Exceeded"
                 return self._make(conditions, ch, w, verdict[0], ipopt, verdict[1], warm_start)
+        if os.environ.get("FE_FAKE_FEASIBLE_START") and _feasible_start(warm_start, conditions) \
+                and warm_start.lap_time_s < sol.lap_time_s:
+            # A local solver started at a lap that meets these limits ends no slower than that lap (the
+            # real OCP's behaviour the feasibility-inclusion rule relies on).
+            sol = LapSolution(stats=sol.stats, channels=dict(warm_start.channels), conditions=sol.conditions,
+                              quadrature_weights_m=warm_start.quadrature_weights_m, primal=warm_start.primal,
+                              duals=warm_start.duals)
         return sol
 
     def _make(self, conditions, ch, w, status, ipopt, message, warm_start):
@@ -263,8 +270,9 @@ class FakeLapProblem:
                 if conditions.energy_cap_kwh is not None and conditions.energy_cap_kwh < below:
                     cold = slow
             # The offset rides in the primal vector, as a real start's solution would in its NLP vectors.
+            step = float(os.environ.get("FE_FAKE_STEP_SLOWDOWN", type(self).step_slowdown))
             offset = (cold if warm_start is None or warm_start.primal is None
-                      else float(warm_start.primal[0]) + type(self).step_slowdown)
+                      else float(warm_start.primal[0]) + step)
             ch = {**ch, "t": np.asarray(ch["t"]) * (1.0 + offset)}
         stats = SolveStats(status=status, ipopt_status=ipopt, message=message,
                            iterations=35 if warm_start is not None else 300, solve_time_s=0.01,
@@ -273,6 +281,18 @@ class FakeLapProblem:
         return LapSolution(stats=stats, channels=ch, conditions=dataclasses.asdict(conditions),
                            quadrature_weights_m=w, primal=np.array([offset, 0.0, 0.0]),
                            duals=(np.zeros(3), np.zeros(3)))
+
+
+def _feasible_start(start, conditions) -> bool:
+    """Whether a solved lap meets ``conditions``' limits (so it is a feasible start for them)."""
+    if start is None or not start.stats.ok or not start.channels:
+        return False
+    c = conditions
+    before = start.conditions.get("power_limit_kw")
+    return ((c.energy_cap_kwh is None or start.energy_kwh <= c.energy_cap_kwh + 1e-9)
+            and (c.delta_t_cap_k is None or start.delta_t_k <= c.delta_t_cap_k + 1e-9)
+            and (c.lap_time_max_s is None or start.lap_time_s <= c.lap_time_max_s)
+            and (before is None or before <= c.power_limit_kw + 1e-9))
 
 
 @pytest.fixture

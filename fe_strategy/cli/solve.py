@@ -124,16 +124,18 @@ class _RichReporter:
     def _print(self, line: str) -> None:
         (self.progress.console if self.progress is not None else self.console).print(line)
 
-    def polish_started(self, case_id, warm_start_from) -> None:
+    def resolve_started(self, case_id, warm_start_from, kind) -> None:
         self.running.append(f"{case_id} from {warm_start_from}")
         if self.progress is not None:
             self.progress.update(self.task, description=escape("re-solving " + ", ".join(self.running)))
 
-    def case_polished(self, case_id, lap_time_s, previous_lap_time_s, improved) -> None:
+    def case_resolved(self, case_id, lap_time_s, previous_lap_time_s, improved, kind, warm_start_from) -> None:
         self.running = [r for r in self.running if not r.startswith(f"{case_id} from ")]
         got = "did not converge" if lap_time_s is None else f"lap {lap_time_s:.3f} s"
         verdict = "faster: replaced" if improved else "kept"
-        self._print(escape(f"boundary re-solve {case_id}: {got} (stored {previous_lap_time_s:.3f} s), {verdict}"))
+        what = ("boundary re-solve" if kind == "polish"
+                else f"inclusion re-solve from {warm_start_from} (tighter limits)")
+        self._print(escape(f"{what} {case_id}: {got} (stored {previous_lap_time_s:.3f} s), {verdict}"))
         if self.progress is not None:
             self.progress.update(self.task, description=escape(self._describe()))
 

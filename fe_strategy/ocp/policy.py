@@ -31,15 +31,18 @@ TOP_SPEED_SLIP = 1.2
 
 
 def solve(problem, conditions: LapConditions, warm_start: LapSolution | None = None, *,
-          cold_fallback: bool = True) -> LapSolution:
-    """Solve the lap for ``conditions`` (resolved); see the module docstring for the policy."""
+          cold_fallback: bool = True, any_power_limit: bool = False) -> LapSolution:
+    """Solve the lap for ``conditions`` (resolved); see the module docstring for the policy.
+    ``any_power_limit``: warm-start from a solution of another power limit too (one that is feasible
+    here, e.g. of a lower limit)."""
     stages: list[SolveStage] = []
     t_start = time.perf_counter()
     reason = provably_infeasible(problem, conditions)
     if reason is not None:
         return _no_result(problem, conditions, "infeasible", "Not_Solved", reason, stages, t_start)
     result = None
-    if warm_start is not None and warm_start.stats.ok and _same_power_limit(warm_start, conditions):
+    usable = warm_start is not None and warm_start.stats.ok
+    if usable and (any_power_limit or _same_power_limit(warm_start, conditions)):
         result = _warm(problem, conditions, warm_start, stages)
     if result is None and not cold_fallback:
         message = ("the warm start was declined (another power limit)" if not stages else

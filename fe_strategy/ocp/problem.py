@@ -98,12 +98,14 @@ class LapProblem:
 
     # ---- solving --------------------------------------------------------------------------------
     def solve(self, conditions: LapConditions, warm_start: LapSolution | None = None, *,
-              cold_fallback: bool = True) -> LapSolution:
+              cold_fallback: bool = True, any_power_limit: bool = False) -> LapSolution:
         """Solve the lap for ``conditions`` (a power mode or limit left unset is the car's); from
         ``warm_start`` (a solution of this or another mesh) when given, else by the cold homotopy.  A
         failed or declined warm start falls back to the cold chain, unless ``cold_fallback`` is False:
-        then it is returned as it ended."""
-        return policy.solve(self, conditions.resolve(self.car), warm_start, cold_fallback=cold_fallback)
+        then it is returned as it ended.  ``any_power_limit``: accept a warm start of another power limit
+        (by default one is declined: decisions.md, "Warm starts across power limits")."""
+        return policy.solve(self, conditions.resolve(self.car), warm_start, cold_fallback=cold_fallback,
+                            any_power_limit=any_power_limit)
 
     def provably_infeasible(self, conditions: LapConditions) -> str | None:
         """Why ``conditions`` cannot be met, when bounds that need no solve prove it; None otherwise."""

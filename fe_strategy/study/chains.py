@@ -133,7 +133,7 @@ def plan_chains(tasks: list[CaseTask], seeds: list[Seed], chain_cases: int = CHA
 
 
 class _CtrlC:
-    """Whether Ctrl-C was pressed during this run.
+    """Whether Ctrl-C was pressed (or SIGTERM received) during this run.
 
     CasADi turns a KeyboardInterrupt inside IPOPT into the return status User_Requested_Stop, and the solve
     carries on (LapProblem falls back to its next stage), so the chain checks this flag after every solve
@@ -145,24 +145,35 @@ class _CtrlC:
 
 _CTRL_C = _CtrlC()
 
+# The signals that stop a run cleanly (the finished cases stored, "run the same command again to resume"),
+# with the handler each has when nobody has set one: Ctrl-C, and SIGTERM, which a scheduler, CI or
+# `timeout` sends at a time limit and which would otherwise end the process at once, without a word.
+STOP_SIGNALS = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
+
 
 @contextmanager
 def watch_ctrl_c():
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield  # a worker process (SIGINT ignored) or a host with its own handler: leave it alone
+    """Within the block, Ctrl-C and SIGTERM set ``_CTRL_C.hit`` and raise KeyboardInterrupt.
+
+    Only in the main thread, and only for a signal whose handler is still the default: a worker process
+    (SIGINT ignored) or a host with its own handler keeps it.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
         return
+    ours = [sig for sig, default in STOP_SIGNALS.items() if signal.getsignal(sig) is default]
 
     def handler(signum, frame):
         _CTRL_C.hit = True
         raise KeyboardInterrupt
 
     _CTRL_C.hit = False
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {sig: signal.signal(sig, handler) for sig in ours}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -241,14 +252,17 @@ def run_chain(job: ChainJob) -> Iterator[tuple]:
 class PolishJob:
     """Re-solve ``tasks`` in turn: the first warm from ``start`` (case ``start_id``), each next one from
     the last improvement, for as long as each beats its incumbent lap time (``incumbents_s``) by more
-    than POLISH_REL_TOL."""
+    than ``min_gain_rel`` (POLISH_REL_TOL for the boundary polish).  ``kind``: "polish" or "inclusion"
+    (a re-solve from a case of tighter limits, which may have another power limit)."""
 
     tasks: list[CaseTask]
     incumbents_s: list[float]
     start_id: str
-    start: LapSolution              # with its NLP vectors
+    start: LapSolution              # with its NLP vectors when solved in this run
     problems: dict[str, ProblemSpec]
     factory: Callable[..., Any] | None = None
+    kind: str = "polish"
+    min_gain_rel: float = POLISH_REL_TOL
 
 
 def ok_outcome(outcome: CaseOutcome | None) -> bool:
@@ -296,14 +310,15 @@ def run_polish(job: PolishJob) -> Iterator[tuple]:
         yield ("polish_started", task.case_id, start_id)
         t0 = time.perf_counter()
         try:
-            solution = problem.solve(task.conditions, warm_start=start, cold_fallback=False)
+            across = {"any_power_limit": True} if job.kind == "inclusion" else {}
+            solution = problem.solve(task.conditions, warm_start=start, cold_fallback=False, **across)
         except Exception:
-            return  # a polish re-solve that raises changes nothing: the stored case stands
+            return  # a re-solve that raises changes nothing: the stored case stands
         if _CTRL_C.hit or solution.stats.user_stopped:
             raise KeyboardInterrupt
         stats = solution.stats
         improved = bool(stats.ok and stats.warm_started
-                        and solution.lap_time_s < incumbent * (1.0 - POLISH_REL_TOL))
+                        and solution.lap_time_s < incumbent * (1.0 - job.min_gain_rel))
         yield ("polished", CaseOutcome(task.case_id, stats.status, stats.message, solution, start_id,
                                        time.perf_counter() - t0), improved)
         if not improved:

@@ -51,6 +51,7 @@ from fe_strategy.study.chains import (
     run_polish,
     watch_ctrl_c,
 )
+from fe_strategy.study.inclusion import violations
 from fe_strategy.study.parallel import Backend, SerialBackend, WorkerLost, make_backend
 from fe_strategy.study.spec import ResolvedStudy, load_study, resolve_study
 from fe_strategy.study.warm_start import realised_fields
@@ -78,13 +79,14 @@ class Reporter:
     def case_finished(self, summary: results.CaseSummary) -> None:
         pass
 
-    def polish_started(self, case_id: str, warm_start_from: str) -> None:
-        pass
+    def resolve_started(self, case_id: str, warm_start_from: str, kind: str) -> None:
+        """A re-solve of a stored case began: ``kind`` "polish" (a chain boundary) or "inclusion" (from a
+        case of tighter limits that was faster)."""
 
-    def case_polished(self, case_id: str, lap_time_s: float | None, previous_lap_time_s: float,
-                      improved: bool) -> None:
-        """A boundary re-solve finished: its lap time (None: it did not converge), the stored one, and
-        whether it replaced the stored case."""
+    def case_resolved(self, case_id: str, lap_time_s: float | None, previous_lap_time_s: float,
+                      improved: bool, kind: str, warm_start_from: str) -> None:
+        """A re-solve finished: its lap time (None: it did not converge), the stored one, and whether it
+        replaced the stored case."""
 
     def end(self) -> None:
         pass
@@ -99,6 +101,7 @@ class StudyRun:
     reused: list[str]                          # already in the file with the same spec hash, optimal
     other_cases: list[str]                     # in the file but not in this study
     polished: list[str] = field(default_factory=list)   # replaced by a faster boundary re-solve
+    included: list[str] = field(default_factory=list)   # replaced by a faster re-solve from tighter limits
 
     @property
     def failed(self) -> list[results.CaseSummary]:
@@ -115,12 +118,12 @@ def default_output(study: ResolvedStudy, mesh_intervals: int | None = None) -> P
 def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, *, force: bool = False,
               workers: int = 1, mesh_intervals: int | None = None, problem_factory: Callable[..., Any] | None = None,
               reporter: Reporter | None = None, backend: Backend | None = None, chain_cases: int | None = None,
-              polish: bool = True) -> StudyRun:
+              polish: bool = True, inclusion: bool = True) -> StudyRun:
     """Solve every case of a study that is not already in ``out``; returns what is stored afterwards.
 
     ``workers``: chains solved at once (the chains themselves never depend on it); ``chain_cases``:
-    cases per chain (default CHAIN_CASES); ``polish``: re-solve at the chain boundaries (see the module
-    docstring)."""
+    cases per chain (default CHAIN_CASES); ``polish``: re-solve at the chain boundaries; ``inclusion``:
+    re-solve every case slower than a case of tighter limits from it (``fe_strategy.study.inclusion``)."""
     if not isinstance(study, ResolvedStudy):
         path = Path(study)
         study = resolve_study(load_study(path), path, mesh_intervals)
@@ -165,27 +168,36 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
 
     forget_problems()
     reporter.begin(study, [t.case_id for t in todo], reused, out)
+    store = _Store(out, study, specs, hashes, tasks,
+                   {cid: stored[cid].resolves for cid in reused if stored[cid].resolves})
     solved: list[str] = []
     polished: list[str] = []
+    included: list[str] = []
     try:
-        if todo:
-            chains = plan_chains(todo, seeds, CHAIN_CASES if chain_cases is None else chain_cases)
-            jobs = [ChainJob(chain, {t.problem_hash: problems[t.problem_hash] for t in chain}, seeds, factory)
-                    for chain in chains]
-            if backend is None:
-                backend = SerialBackend() if len(jobs) == 1 or workers == 1 else make_backend(min(workers, len(jobs)))
-            with watch_ctrl_c():
-                outcomes, order = _collect(backend, jobs, out, study, specs, hashes, tasks, reporter)
+        with watch_ctrl_c():
+            outcomes: dict[str, CaseOutcome] = {}
+            if todo:
+                chains = plan_chains(todo, seeds, CHAIN_CASES if chain_cases is None else chain_cases)
+                jobs = [ChainJob(chain, {t.problem_hash: problems[t.problem_hash] for t in chain}, seeds, factory)
+                        for chain in chains]
+                if backend is None:
+                    backend = SerialBackend() if len(jobs) == 1 or workers == 1 else \
+                        make_backend(min(workers, len(jobs)))
+                outcomes, order = _collect(backend, jobs, store, reporter)
                 solved = [cid for ids in order for cid in ids]
                 if polish:
                     polish_jobs = plan_polish(order, outcomes, tasks, problems, factory)
                     if polish_jobs:
-                        polished = _collect_polish(backend, polish_jobs, outcomes, out, study, specs, hashes, tasks,
-                                                   reporter)
+                        polished = _collect_polish(backend, polish_jobs, _best_laps(outcomes), store, reporter)
+            if inclusion:
+                best = {**{cid: (stored[cid].lap_time_s, None) for cid in reused if stored[cid].ok},
+                        **_best_laps(outcomes)}
+                included = _enforce_inclusion(backend or SerialBackend(), best, store, tasks, problems, factory,
+                                              reporter)
     finally:
         reporter.end()
     summaries = results.read_summaries(out, [c.case_id for c in study.cases])
-    return StudyRun(out, study, summaries, solved, reused, other, polished)
+    return StudyRun(out, study, summaries, solved, reused, other, polished, included)
 
 
 def _finish(events):
@@ -194,18 +206,18 @@ def _finish(events):
         close()  # a process backend stops its workers
 
 
-def _collect(backend: Backend, jobs: list[ChainJob], out: Path, study: ResolvedStudy, specs, hashes, tasks,
+def _collect(backend: Backend, jobs: list[ChainJob], store: _Store,
              reporter: Reporter) -> tuple[dict[str, CaseOutcome], list[list[str]]]:
     """Run the chains on the backend and store every case as it finishes; returns the outcomes and, per
     chain, the ids in the order they finished."""
     outcomes: dict[str, CaseOutcome] = {}
     order: list[list[str]] = [[] for _ in jobs]
 
-    def store(job_index: int, outcome: CaseOutcome) -> None:
-        _store(out, study, outcome, specs, hashes, tasks)
+    def keep(job_index: int, outcome: CaseOutcome) -> None:
+        store.write(outcome)
         outcomes[outcome.case_id] = outcome
         order[job_index].append(outcome.case_id)
-        reporter.case_finished(results.read_summary(out, outcome.case_id))
+        reporter.case_finished(results.read_summary(store.out, outcome.case_id))
 
     events = backend.run(jobs, run_chain)
     try:
@@ -213,48 +225,94 @@ def _collect(backend: Backend, jobs: list[ChainJob], out: Path, study: ResolvedS
             if isinstance(event, WorkerLost):
                 for t in jobs[job_index].tasks:
                     if t.case_id not in outcomes:
-                        store(job_index, CaseOutcome(t.case_id, "failed", event.message))
+                        keep(job_index, CaseOutcome(t.case_id, "failed", event.message))
             elif event[0] == "started":
                 reporter.case_started(event[1], event[2])
             elif event[0] == "finished":
-                store(job_index, event[1])
+                keep(job_index, event[1])
     finally:
         _finish(events)
     return outcomes, order
 
 
-def _collect_polish(backend: Backend, jobs: list[PolishJob], outcomes: dict[str, CaseOutcome], out: Path,
-                    study: ResolvedStudy, specs, hashes, tasks, reporter: Reporter) -> list[str]:
-    """Run the polish jobs; a re-solve faster than everything stored for its case replaces it (so the
-    result does not depend on the order the jobs finish in).  Returns the replaced ids."""
-    best_s = {cid: o.solution.lap_time_s for cid, o in outcomes.items() if ok_outcome(o)}
+def _best_laps(outcomes: dict[str, CaseOutcome]) -> dict[str, tuple[float, Any]]:
+    """case id -> (lap time, solution) of the solved cases among ``outcomes``."""
+    return {cid: (o.solution.lap_time_s, o.solution) for cid, o in outcomes.items() if ok_outcome(o)}
+
+
+def _collect_polish(backend: Backend, jobs: list[PolishJob], best: dict[str, tuple[float, Any]], store: _Store,
+                    reporter: Reporter) -> list[str]:
+    """Run re-solve jobs (boundary polish or inclusion); a re-solve faster than everything stored for its
+    case replaces it (so the result does not depend on the order the jobs finish in) and is recorded on
+    the case.  ``best`` (case id -> (lap time, solution)) is updated.  Returns the replaced ids."""
     replaced: list[str] = []
     events = backend.run(jobs, run_polish)
+    kinds = {(job.tasks[0].case_id, job.start_id): job.kind for job in jobs}
     try:
         for _, event in events:
             if isinstance(event, WorkerLost):
-                continue  # a lost polish job changes nothing
+                continue  # a lost re-solve changes nothing
             if event[0] == "polish_started":
-                reporter.polish_started(event[1], event[2])
+                reporter.resolve_started(event[1], event[2], kinds.get((event[1], event[2]), "polish"))
                 continue
             outcome, improved = event[1], event[2]
+            kind = kinds.get((outcome.case_id, outcome.warm_start_from), "polish")
             lap = outcome.solution.lap_time_s if ok_outcome(outcome) else None
-            previous = best_s[outcome.case_id]
+            previous = best[outcome.case_id][0]
             better = improved and lap is not None and lap < previous
             if better:
-                _store(out, study, outcome, specs, hashes, tasks)
-                best_s[outcome.case_id] = lap
+                store.write(outcome, {"kind": kind, "from": outcome.warm_start_from, "before_s": previous,
+                                      "after_s": lap})
+                best[outcome.case_id] = (lap, outcome.solution)
                 if outcome.case_id not in replaced:
                     replaced.append(outcome.case_id)
-            reporter.case_polished(outcome.case_id, lap, previous, better)
+            reporter.case_resolved(outcome.case_id, lap, previous, better, kind, outcome.warm_start_from)
     finally:
         _finish(events)
     return replaced
 
 
-def _store(out: Path, study: ResolvedStudy, outcome: CaseOutcome, specs, hashes, tasks) -> None:
-    task = tasks[outcome.case_id]
-    results.write_case(out, outcome.case_id, spec=specs[outcome.case_id], spec_hash=hashes[outcome.case_id],
-                       problem_hash=task.problem_hash, solution=outcome.solution, status=outcome.status,
-                       message=outcome.message, index=task.index, warm_start_from=outcome.warm_start_from,
-                       study_name=study.name)
+def _enforce_inclusion(backend: Backend, best: dict[str, tuple[float, Any]], store: _Store, tasks, problems, factory,
+                       reporter: Reporter) -> list[str]:
+    """Round after round, re-solve every case slower than a case of tighter limits warm from the fastest
+    such case, until a round improves nothing.  Returns the replaced ids."""
+    replaced: list[str] = []
+    tried: set[tuple[str, str, float]] = set()
+    for _ in range(len(best)):
+        pairs = violations((cid, tasks[cid].problem_hash, tasks[cid].fields, lap) for cid, (lap, _) in best.items()
+                           if cid in tasks)
+        pairs = [(slow, fast) for slow, fast in pairs if (slow, fast, best[fast][0]) not in tried]
+        if not pairs:
+            break
+        jobs = []
+        for slow, fast in pairs:
+            tried.add((slow, fast, best[fast][0]))
+            start = best[fast][1] or results.load_solution(store.out, fast)
+            ph = tasks[slow].problem_hash
+            jobs.append(PolishJob([tasks[slow]], [best[slow][0]], fast, start, {ph: problems[ph]}, factory,
+                                  kind="inclusion", min_gain_rel=0.0))
+        now = _collect_polish(backend, jobs, best, store, reporter)
+        replaced += [cid for cid in now if cid not in replaced]
+        if not now:
+            break
+    return replaced
+
+
+class _Store:
+    """Writes the study's cases to its results file, with the record of each case's re-solves."""
+
+    def __init__(self, out: Path, study: ResolvedStudy, specs, hashes, tasks, resolves: dict[str, list]):
+        self.out, self.study, self.specs, self.hashes, self.tasks = out, study, specs, hashes, tasks
+        self.resolves = {cid: list(r) for cid, r in resolves.items()}
+
+    def write(self, outcome: CaseOutcome, resolve: dict | None = None) -> None:
+        cid = outcome.case_id
+        if resolve is not None:
+            self.resolves.setdefault(cid, []).append(resolve)
+        else:
+            self.resolves.pop(cid, None)   # a fresh solve of the case: no re-solve of it yet
+        task = self.tasks[cid]
+        results.write_case(self.out, cid, spec=self.specs[cid], spec_hash=self.hashes[cid],
+                           problem_hash=task.problem_hash, solution=outcome.solution, status=outcome.status,
+                           message=outcome.message, index=task.index, warm_start_from=outcome.warm_start_from,
+                           study_name=self.study.name, resolves=self.resolves.get(cid, []))

@@ -179,6 +179,7 @@ class CaseSummary:
     warm_start_from: str = ""
     index: int = 0
     has_trajectory: bool = False
+    resolves: list = field(default_factory=list)   # re-solves that replaced the lap: kind, from, before_s, after_s
 
     @property
     def ok(self) -> bool:
@@ -205,6 +206,7 @@ class CaseSummary:
         out["iterations"] = int(self.iterations)
         out["n_variables"] = int(self.n_variables)
         out["warm_start_from"] = self.warm_start_from or None
+        out["resolves"] = list(self.resolves)
         out.update(self.case_fields())
         return out
 
@@ -281,6 +283,10 @@ def _summary_from_group(group, case_id: str) -> CaseSummary:
         spec = json.loads(_attr(group, "spec_json", "{}") or "{}")
     except json.JSONDecodeError:
         spec = {}
+    try:
+        resolves = json.loads(_attr(group, "resolves_json", "[]") or "[]")
+    except json.JSONDecodeError:
+        resolves = []
     return CaseSummary(
         case_id=case_id, status=str(_attr(group, "status", "failed")), message=str(_attr(group, "message", "")),
         **{k: float(_attr(group, k, float("nan"))) for k in HEADLINE},
@@ -288,7 +294,7 @@ def _summary_from_group(group, case_id: str) -> CaseSummary:
         iterations=int(_attr(group, "iterations", 0)), n_variables=int(_attr(group, "n_variables", 0)),
         spec=spec, spec_hash=str(_attr(group, "spec_hash", "")), problem_hash=str(_attr(group, "problem_hash", "")),
         ipopt_status=str(_attr(group, "ipopt_status", "")), warm_start_from=str(_attr(group, "warm_start_from", "")),
-        index=int(_attr(group, "index", 0)), has_trajectory="s" in group)
+        index=int(_attr(group, "index", 0)), has_trajectory="s" in group, resolves=resolves)
 
 
 def case_ids(path: str | Path) -> list[str]:
@@ -415,8 +421,10 @@ def atomic_update(path: str | Path, study_name: str | None = None):
 
 def write_case(path: str | Path, case_id: str, *, spec: dict, spec_hash: str, problem_hash: str = "",
                solution=None, status: str | None = None, message: str | None = None, index: int = 0,
-               warm_start_from: str | None = None, study_name: str | None = None) -> None:
-    """Store (or replace) one case atomically; ``solution`` may be None for a solve that raised."""
+               warm_start_from: str | None = None, study_name: str | None = None,
+               resolves: list[dict] | None = None) -> None:
+    """Store (or replace) one case atomically; ``solution`` may be None for a solve that raised.
+    ``resolves``: the re-solves that replaced the case's lap (kind, from, before_s, after_s)."""
     with atomic_update(path, study_name) as f:
         cases = f[CASES_GROUP]
         if case_id in cases:
@@ -441,6 +449,7 @@ def write_case(path: str | Path, case_id: str, *, spec: dict, spec_hash: str, pr
             "stages_json": json.dumps([st.to_dict() for st in getattr(stats, "stages", []) or []], default=str),
             "conditions_json": json.dumps(getattr(solution, "conditions", {}) or {}, default=str),
             "warm_start_from": warm_start_from or "",
+            "resolves_json": json.dumps(resolves or [], default=str),
             "package_version": __version__, "model_version": MODEL_VERSION,
             "written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
