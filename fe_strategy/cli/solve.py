@@ -71,6 +71,8 @@ def summary_table(summaries, title: str, sources: dict[str, str] | None = None) 
         figures = [_fmt(s.lap_time_s, ".3f"), _fmt(s.energy_kwh, ".3f"), _fmt(s.regen_kwh, ".3f"),
                    _fmt(s.delta_t_k, ".3f"), _fmt(s.peak_heat_kw, ".2f")] if ok else ["-"] * 5
         note = "" if s.status == "optimal" else f"{s.ipopt_status}: {s.message}" if s.ipopt_status else s.message
+        if s.start_spread_s is not None:
+            note = (note + "; " if note else "") + f"cold-start spread {s.start_spread_s:.3f} s"
         table.add_row(escape(s.case_id), status, *figures, _fmt(s.solve_time_s, ".1f"), str(s.iterations),
                       escape(s.warm_start_from or "cold"), escape(note))
     return table
@@ -254,6 +256,11 @@ def show(
     console.print(summary_table(summaries, str(file)))
     if not summaries:
         console.print("no cases in the file yet")
+    spreads = [(s.start_spread_s, s.case_id) for s in summaries if s.start_spread_s is not None]
+    if spreads:
+        spread, worst = max(spreads)
+        console.print(escape(f"cold starts: {len(spreads)} cases solved from {len(summaries[0].starts) or 2}+ "
+                             f"starts; largest spread {spread:.3f} s ({worst}), the fastest start kept"))
 
 
 @app.command("plot")

@@ -74,6 +74,20 @@ def min_curvature_line(track, car: Car, ds_m: float = 2.0) -> dict[str, np.ndarr
     return {"s": s, "n": n, "curvature": kappa_path, "xi": xi, "ds_path_ds": speed}
 
 
+def centreline(track, ds_m: float = 2.0) -> dict[str, np.ndarray]:
+    """The centreline as a line of the same form as ``min_curvature_line``: n = 0, the track's curvature,
+    heading along the centreline."""
+    length = float(track.length_m)
+    m = max(200, int(math.ceil(length / ds_m)))
+    s = np.linspace(0.0, length, m, endpoint=False)
+    return {"s": s, "n": np.zeros(m), "curvature": np.asarray(track.curvature(s), dtype=float), "xi": np.zeros(m),
+            "ds_path_ds": np.ones(m)}
+
+
+#: The lines a cold start may follow: the quasi-steady profile and every guess are built along it.
+START_LINES = {"racing_line": min_curvature_line, "centreline": lambda track, car: centreline(track)}
+
+
 def _static_peaks(car: Car) -> tuple[float, float, float]:
     """Peak lateral, rear longitudinal and mean longitudinal friction at the static loads."""
     a, b = car.body.cg_to_front_axle_m, car.body.cg_to_rear_axle_m
@@ -169,9 +183,10 @@ def _small_slip_stiffness(car: Car, fz: np.ndarray, front: bool) -> np.ndarray:
 
 
 def quasi_static_guess(track, car: Car, s_nodes: np.ndarray, power_limit_kw: float,
-                       speed_cap_ms: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Every variable of the quasi-static lap problem at the nodes, unscaled, by name."""
-    line = min_curvature_line(track, car)
+                       speed_cap_ms: np.ndarray | None = None, line_name: str = "racing_line") -> dict[str, np.ndarray]:
+    """Every variable of the quasi-static lap problem at the nodes, unscaled, by name, along a line of
+    ``START_LINES`` (the minimum-curvature racing line by default)."""
+    line = START_LINES[line_name](track, car)
     prof = quasi_steady_profile(track, car, power_limit_kw, line=line)
     period = float(track.length_m)
     u = np.interp(s_nodes, prof["s"], prof["u"], period=period)

@@ -35,6 +35,10 @@ class SolverOptions:
     # A warm start that has not converged by then is abandoned for the cold homotopy
     # (decisions.md, "Warm-start iteration limit").
     warm_max_iter: int = 600
+    # Cold solves run the homotopy from each of these lines and keep the fastest lap: the OCP has local
+    # optima, and which one a start lands in is the largest error of a single cold solve
+    # (decisions.md, "Multi-start cold solves").
+    cold_starts: tuple[str, ...] = ("racing_line", "centreline")
     codegen: bool = True          # compiled NLP functions (cached on disk); False: CasADi's VM
     extra: dict = field(default_factory=dict)
 

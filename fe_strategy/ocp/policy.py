@@ -50,22 +50,30 @@ def solve(problem, conditions: LapConditions, warm_start: LapSolution | None = N
                    + (f" ({stages[-1].rejected})" if stages[-1].rejected else ""))
         return _no_result(problem, conditions, "failed", stages[-1].ipopt_status if stages else "Not_Solved",
                           message, stages, t_start)
+    starts: list[dict] = []
     if result is None:
-        result = _cold(problem, conditions, stages)
-    tr, xopt, duals = result
-    if tr.variant == "full" and converged(stages[-1].ipopt_status) and not tr.overlap_free(xopt):
-        # A local optimum that overlaps the pedals: re-solve from it with a ten times larger penalty.
+        result = _cold(problem, conditions, stages, starts)
+    tr, xopt, duals, final = result
+    if tr.variant == "full" and converged(final.ipopt_status) and not tr.overlap_free(xopt):
+        xopt, final, duals = _without_overlap(problem, conditions, xopt, stages, final.start)
         tr = problem.transcription("full")
-        xopt, record, duals = tr.run(conditions, xopt, Stage.OVERLAP_PENALTY, warm=False,
-                                     overlap_penalty=10.0 * OVERLAP_PENALTY)
-        stages.append(record)
-    final = stages[-1]
     status, message = status_of(final.ipopt_status)
     if status in ("optimal", "acceptable") and tr.variant == "full" and not tr.overlap_free(xopt):
         status, message = "failed", ("IPOPT converged to a local optimum with pedal overlap (drive and brake "
                                      "torque together), which eq. 32-33 forbid")
     stats = _stats(status, final.ipopt_status, message, stages, t_start, tr)
+    stats.starts = starts
     return build_solution(problem, tr, xopt, duals, conditions, stats)
+
+
+def _without_overlap(problem, conditions: LapConditions, xopt, stages: list[SolveStage], start: str):
+    """A local optimum that overlaps the pedals, re-solved from itself with a ten times larger penalty."""
+    tr = problem.transcription("full")
+    xopt, record, duals = tr.run(conditions, xopt, Stage.OVERLAP_PENALTY, warm=False,
+                                 overlap_penalty=10.0 * OVERLAP_PENALTY)
+    record.start = start
+    stages.append(record)
+    return xopt, record, duals
 
 
 def _stats(status: str, ipopt_status: str, message: str, stages: list[SolveStage], t_start: float,
@@ -149,11 +157,11 @@ def _warm(problem, conditions: LapConditions, sol: LapSolution, stages: list[Sol
                 xopt, record, duals = tr.run(conditions, x0, stage, warm=True, duals=duals0, overlap_penalty=weight)
                 stages.append(record)
                 if record.ipopt_status == USER_STOP:
-                    return tr, xopt, duals
+                    return tr, xopt, duals, record
                 if not _final(record):
                     return None     # the primal-dual start failed: the cold homotopy
                 if tr.overlap_free(xopt):
-                    return tr, xopt, duals
+                    return tr, xopt, duals, record
                 record.rejected = "pedal overlap"
                 x0, duals0 = xopt, duals
             # A local optimum with pedal overlap at the full weight too (seen after large condition
@@ -163,22 +171,53 @@ def _warm(problem, conditions: LapConditions, sol: LapSolution, stages: list[Sol
     tr = problem.transcription("full", "cold")
     xopt, record, duals = tr.run(conditions, _guess_from_solution(problem, tr, sol), Stage.PRIMAL, warm=False)
     stages.append(record)
-    return (tr, xopt, duals) if _final(record) else None
+    return (tr, xopt, duals, record) if _final(record) else None
 
 
-def _cold(problem, conditions: LapConditions, stages: list[SolveStage]):
-    """Homotopy: quasi-static wheels from the quasi-steady guess, then the 7-DOF car."""
+def _cold(problem, conditions: LapConditions, stages: list[SolveStage], starts: list[dict]):
+    """The homotopy from each start line of ``SolverOptions.cold_starts``; the fastest converged lap
+    without pedal overlap wins (else the last start's result).  ``starts`` gets each start's outcome."""
+    best = last = None
+    for line in problem.options.cold_starts:
+        last = _homotopy(problem, conditions, stages, line)
+        tr, xopt, _, record = last
+        if record.ipopt_status == USER_STOP or status_of(record.ipopt_status)[0] == "infeasible":
+            return last     # Ctrl-C, or a lap that cannot be driven from any start
+        lap = None
+        if tr.variant == "full" and converged(record.ipopt_status):
+            if not tr.overlap_free(xopt):
+                xopt, record, duals = _without_overlap(problem, conditions, xopt, stages, line)
+                last = (tr, xopt, duals, record)
+            if converged(record.ipopt_status) and tr.overlap_free(xopt):
+                lap = lap_time_s(problem, tr, xopt, conditions)
+        starts.append({"line": line, "status": status_of(record.ipopt_status)[0], "lap_time_s": lap})
+        if lap is not None and (best is None or lap < best[0]):
+            best = (lap, last)
+    return best[1] if best is not None else last
+
+
+def _homotopy(problem, conditions: LapConditions, stages: list[SolveStage], line: str):
+    """Quasi-static wheels from the quasi-steady guess along ``line``, then the 7-DOF car."""
     qs = problem.transcription("quasi_static")
-    guess = quasi_static_guess(problem.track, problem.car, problem.s_nodes, conditions.power_limit_kw)
+    guess = quasi_static_guess(problem.track, problem.car, problem.s_nodes, conditions.power_limit_kw,
+                               line_name=line)
     x_qs, record, duals_qs = qs.run(conditions, qs.pack(guess), Stage.QUASI_STATIC, warm=False)
+    record.start = line
     stages.append(record)
     if record.ipopt_status == USER_STOP or status_of(record.ipopt_status)[0] == "infeasible":
-        return qs, x_qs, duals_qs    # Ctrl-C or a lap that cannot be driven: stop here
+        return qs, x_qs, duals_qs, record
     full = problem.transcription("full")
     full_guess = _full_from_quasi_static(problem, qs, qs.unpack(x_qs), conditions)
     xopt, record, duals = full.run(conditions, full.pack(full_guess), Stage.FULL, warm=False)
+    record.start = line
     stages.append(record)
-    return full, xopt, duals
+    return full, xopt, duals, record
+
+
+def lap_time_s(problem, tr: Transcription, xopt, conditions: LapConditions) -> float:
+    """The lap time of an NLP solution: the Radau quadrature of S_f (as the cost has it)."""
+    sf = node_outputs(problem, tr, tr.unpack(xopt), conditions)["sf"].ravel()
+    return float(np.dot(problem.grid.quadrature_weights_m, sf[1:]))
 
 
 def _full_from_quasi_static(problem, qs: Transcription, values: dict, conditions: LapConditions) -> dict:

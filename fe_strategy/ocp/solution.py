@@ -56,6 +56,7 @@ class SolveStage:
     warm: bool = False
     n_intervals: int = 0
     rejected: str | None = None      # why a converged stage was not taken (e.g. pedal overlap)
+    start: str = ""                  # the cold start's line (SolverOptions.cold_starts)
 
     @classmethod
     def from_dict(cls, data: dict) -> SolveStage:
@@ -67,6 +68,8 @@ class SolveStage:
         out["stage"] = str(self.stage)
         if out["rejected"] is None:
             del out["rejected"]
+        if not out["start"]:
+            del out["start"]
         return out
 
 
@@ -82,6 +85,8 @@ class SolveStats:
     n_variables: int
     n_constraints: int
     stages: list[SolveStage] = field(default_factory=list)
+    # Each cold start's outcome (line, status, lap_time_s or None), when the cold homotopy ran.
+    starts: list[dict] = field(default_factory=list)
 
     def __post_init__(self):
         self.stages = [st if isinstance(st, SolveStage) else SolveStage.from_dict(st) for st in self.stages]
@@ -89,6 +94,12 @@ class SolveStats:
     @property
     def ok(self) -> bool:
         return self.status in OK_STATUSES
+
+    @property
+    def start_spread_s(self) -> float | None:
+        """The slowest minus the fastest converged cold start's lap (None with fewer than two)."""
+        laps = [st["lap_time_s"] for st in self.starts if st.get("lap_time_s") is not None]
+        return max(laps) - min(laps) if len(laps) >= 2 else None
 
     @property
     def warm_started(self) -> bool:

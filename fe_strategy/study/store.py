@@ -180,6 +180,13 @@ class CaseSummary:
     index: int = 0
     has_trajectory: bool = False
     resolves: list = field(default_factory=list)   # re-solves that replaced the lap: kind, from, before_s, after_s
+    starts: list = field(default_factory=list)     # the cold starts' outcomes: line, status, lap_time_s
+
+    @property
+    def start_spread_s(self) -> float | None:
+        """Slowest minus fastest converged cold start (None with fewer than two)."""
+        laps = [st["lap_time_s"] for st in self.starts if st.get("lap_time_s") is not None]
+        return max(laps) - min(laps) if len(laps) >= 2 else None
 
     @property
     def ok(self) -> bool:
@@ -207,6 +214,8 @@ class CaseSummary:
         out["n_variables"] = int(self.n_variables)
         out["warm_start_from"] = self.warm_start_from or None
         out["resolves"] = list(self.resolves)
+        out["cold_starts"] = list(self.starts)
+        out["start_spread_s"] = _num(self.start_spread_s)
         out.update(self.case_fields())
         return out
 
@@ -285,8 +294,9 @@ def _summary_from_group(group, case_id: str) -> CaseSummary:
         spec = {}
     try:
         resolves = json.loads(_attr(group, "resolves_json", "[]") or "[]")
+        starts = json.loads(_attr(group, "starts_json", "[]") or "[]")
     except json.JSONDecodeError:
-        resolves = []
+        resolves, starts = [], []
     return CaseSummary(
         case_id=case_id, status=str(_attr(group, "status", "failed")), message=str(_attr(group, "message", "")),
         **{k: float(_attr(group, k, float("nan"))) for k in HEADLINE},
@@ -294,7 +304,7 @@ def _summary_from_group(group, case_id: str) -> CaseSummary:
         iterations=int(_attr(group, "iterations", 0)), n_variables=int(_attr(group, "n_variables", 0)),
         spec=spec, spec_hash=str(_attr(group, "spec_hash", "")), problem_hash=str(_attr(group, "problem_hash", "")),
         ipopt_status=str(_attr(group, "ipopt_status", "")), warm_start_from=str(_attr(group, "warm_start_from", "")),
-        index=int(_attr(group, "index", 0)), has_trajectory="s" in group, resolves=resolves)
+        index=int(_attr(group, "index", 0)), has_trajectory="s" in group, resolves=resolves, starts=starts)
 
 
 def case_ids(path: str | Path) -> list[str]:
@@ -357,7 +367,7 @@ def load_solution(path: str | Path, case_id: str):
         n_constraints = int(_attr(g, "n_constraints", 0))
     stats = SolveStats(status=summ.status, ipopt_status=summ.ipopt_status, message=summ.message,
                        iterations=summ.iterations, solve_time_s=summ.solve_time_s, n_variables=summ.n_variables,
-                       n_constraints=n_constraints, stages=stages, **times)
+                       n_constraints=n_constraints, stages=stages, starts=summ.starts, **times)
     return LapSolution(stats=stats, channels=channels, conditions=conditions, quadrature_weights_m=weights)
 
 
@@ -450,6 +460,7 @@ def write_case(path: str | Path, case_id: str, *, spec: dict, spec_hash: str, pr
             "conditions_json": json.dumps(getattr(solution, "conditions", {}) or {}, default=str),
             "warm_start_from": warm_start_from or "",
             "resolves_json": json.dumps(resolves or [], default=str),
+            "starts_json": json.dumps(getattr(stats, "starts", []) or [], default=str),
             "package_version": __version__, "model_version": MODEL_VERSION,
             "written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }

@@ -1,0 +1,45 @@
+"""Multi-start cold solves: the homotopy runs from each start line and the fastest lap is kept.
+
+On test_circuit (40 intervals, no cap) the racing-line and centreline starts land in different local
+optima; the solve must keep the faster, record both, and the kept lap must be a true optimum (a warm
+re-solve from it stays there).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+import fe_strategy as fe
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def lap():
+    return fe.Lap(fe.load_track("test_circuit"), fe.load_car("gen2"), mesh=fe.Mesh(intervals=40))
+
+
+@pytest.fixture(scope="module")
+def free(lap):
+    return lap.solve(power_mode="race")
+
+
+def test_every_start_is_recorded_and_the_fastest_is_kept(free):
+    st = free.stats
+    assert st.status == "optimal"
+    lines = [s["line"] for s in st.starts]
+    assert lines == list(fe.SolverOptions().cold_starts) and len(lines) >= 2
+    laps = [s["lap_time_s"] for s in st.starts]
+    assert all(t is not None for t in laps)
+    # Two different optima (they differ far more than the solver's tolerance), and the kept lap is the faster.
+    assert max(laps) - min(laps) > 1e-3 * min(laps)
+    assert free.lap_time_s == pytest.approx(min(laps), rel=1e-9)
+    assert st.start_spread_s == pytest.approx(max(laps) - min(laps))
+    # Each start ran its own homotopy: a quasi-static stage and a full stage per line.
+    assert [(s.stage, s.start) for s in st.stages if s.stage in ("quasi_static", "full")] == \
+        [(stage, line) for line in lines for stage in ("quasi_static", "full")]
+
+
+def test_the_kept_lap_is_a_local_optimum(lap, free):
+    again = lap.solve(power_mode="race", warm_start=free)
+    assert again.stats.warm_started and again.lap_time_s == pytest.approx(free.lap_time_s, rel=1e-5)
