@@ -135,9 +135,9 @@ class _RichReporter:
         self.running = [r for r in self.running if not r.startswith(f"{case_id} from ")]
         got = "did not converge" if lap_time_s is None else f"lap {lap_time_s:.3f} s"
         verdict = "faster: replaced" if improved else "kept"
-        what = ("boundary re-solve" if kind == "polish"
-                else f"inclusion re-solve from {warm_start_from} (tighter limits)")
-        self._print(escape(f"{what} {case_id}: {got} (stored {previous_lap_time_s:.3f} s), {verdict}"))
+        what = (f"boundary re-solve {case_id}" if kind == "polish"
+                else f"inclusion re-solve {case_id} from {warm_start_from} (tighter limits)")
+        self._print(escape(f"{what}: {got} (stored {previous_lap_time_s:.3f} s), {verdict}"))
         if self.progress is not None:
             self.progress.update(self.task, description=escape(self._describe()))
 
