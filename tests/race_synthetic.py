@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fe_strategy.analysis.surrogate import Surrogate, fit_mode
+from fe_strategy.strategy.surrogate import Surrogate, fit_mode
 
 PAPER_COEFFS = (3.063, -22.32, 67.24, -100.1, 138.3)
 SOC_GRID = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
@@ -41,7 +41,7 @@ def synthetic_surrogate(k_heat=0.55, attack=True, gain_s_per_kwh=1.0, pack_kwh=5
 
 
 def race_spec(**race):
-    from fe_strategy.race_spec import parse_race
+    from fe_strategy.strategy.race_spec import parse_race
 
     attack = race.pop("attack", {"activations": 0})
     events = race.pop("events", [])

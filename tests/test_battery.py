@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from fe_strategy.cars import CARS_DIR, load_car
+from fe_strategy.data.cars import CARS_DIR, load_car
 from fe_strategy.model import battery
 from fe_strategy.model.loads import loads_for_forces
 from fe_strategy.model.vehicle import OUTPUT_NAMES, VehicleModel, default_params
@@ -163,3 +163,51 @@ def test_pack_energy_matches_parameters_md():
     assert battery.pack_energy_kwh(car, 0.0, 1.0) == pytest.approx(55.3, rel=0.01)
     # the OCV rises with SOC: the upper half holds more energy
     assert battery.pack_energy_kwh(car, 0.5, 1.0) > battery.pack_energy_kwh(car, 0.0, 0.5)
+
+
+def test_numpy_path_follows_the_casadi_splines(gen2):
+    # On numpy arrays the curves are the CasADi splines sampled at NUMPY_CURVE_POINTS SOCs, linear in between:
+    # within 1e-6 of each curve's size (docs/decisions.md); floats alone keep the CasADi path (the OCP's).
+    import casadi as ca
+
+    soc = np.linspace(0.0, 1.0, 257)
+    for func in (battery.open_circuit_voltage, battery.resistance, battery.entropic_coefficient):
+        on_numpy = func(gen2, soc)
+        assert isinstance(on_numpy, np.ndarray) and on_numpy.shape == soc.shape
+        spline = np.array([float(func(gen2, float(s))) for s in soc])
+        assert np.max(np.abs(on_numpy - spline)) < 1e-6 * np.max(np.abs(spline))
+        assert isinstance(func(gen2, 0.5), ca.DM)
+    u, r = battery.open_circuit_voltage(gen2, soc), battery.resistance(gen2, soc)
+    p = np.linspace(-250e3, 250e3, soc.size)
+    current = battery.current_a(p, u, r)
+    assert isinstance(current, np.ndarray)
+    by_casadi = np.array([float(battery.current_a(float(a), float(b), float(c))) for a, b, c in zip(p, u, r,
+                                                                                                     strict=True)])
+    assert np.allclose(current, by_casadi, rtol=1e-13, atol=1e-9)
+    speed = np.linspace(0.0, 80.0, 81)
+    cooling = battery.cooling_coefficient_wk(gen2, speed)
+    assert np.array_equal(cooling, [float(battery.cooling_coefficient_wk(gen2, float(v))) for v in speed])
+
+
+def test_numpy_path_holds_the_curves_beyond_the_table(gen2):
+    # A lap started at SOC 0 runs below the table: the numpy path holds the end values there.
+    low = float(gen2.battery_table["soc"][0])
+    for func in (battery.open_circuit_voltage, battery.resistance, battery.entropic_coefficient):
+        assert func(gen2, np.array([low - 0.05]))[0] == pytest.approx(float(func(gen2, low)), rel=1e-12)
+
+
+def test_lap_integrator_uses_the_vehicle_models_battery(model):
+    # The surrogate's integrator steps this module's functions: its rates are the OCP's ODE (eq. 43-50).
+    from fe_strategy.strategy.battery_integrator import BatteryIntegrator
+
+    car = model.car
+    soc, t_batt = 0.42, 311.15
+    x = [40.0, 0.0, 0.0, *([40.0 / 0.325] * 4), t_batt, soc]
+    inp = [0.0, 650.0, 0.0]
+    xdot = np.asarray(model.ode(x, inp, loads_for_forces(car, 0.0, 0.0, 40.0), default_params(car, 25.0))[0]).ravel()
+    o = _outputs(model, soc, t_batt, 650.0)
+    integrator = BatteryIntegrator(car, 25.0)
+    soc_rate, t_rate = integrator.rates(o["power_ress"], integrator.cooling_wk(40.0)[0], np.array(soc),
+                                        np.array(t_batt))
+    assert float(t_rate) == pytest.approx(xdot[7], rel=1e-6)
+    assert float(soc_rate) == pytest.approx(xdot[8], rel=1e-6)

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.interpolate import CubicSpline
 
 from fe_strategy.data.cars import load_car
 from fe_strategy.data.track import load_track
+from fe_strategy.model import battery
 from fe_strategy.model.battery import thermal_mass_jk
 from fe_strategy.model.powertrain import motor_wheel_torque_limit_nm
 from fe_strategy.ocp.conditions import LapConditions, Phase
@@ -91,19 +93,72 @@ def test_nlp_is_built_once_across_a_sweep_of_conditions(problem, laps):
     assert problem.builds == before
 
 
+def _periodic(s, values):
+    """Periodic cubic spline through a node channel (the lap closes: the last node is the first)."""
+    values = np.asarray(values, dtype=float).copy()
+    values[-1] = values[0]
+    return CubicSpline(s, values, bc_type="periodic")
+
+
+def lap_time_along_the_path(track, channels, points=40001):
+    """The time the car takes along the path it drives at the speed it drives it: the integral of
+    |dr| / |V|, with r from the track and the lateral offset n (not from S_f) and |V| = sqrt(u^2 + v^2),
+    on a fine resampling (splines of the node values)."""
+    s = channels["s"]
+    fine = np.linspace(0.0, s[-1], points)
+    x, y = track.to_xy(fine, _periodic(s, channels["n"])(fine))
+    speed = _periodic(s, np.hypot(channels["u"], channels["v"]))(fine)
+    return float(np.sum(np.hypot(np.diff(x), np.diff(y)) / (0.5 * (speed[1:] + speed[:-1]))))
+
+
+def _antiderivative(car, curve):
+    """SOC grid and the running integral over SOC of a battery curve (fine trapezoid of the spline)."""
+    soc = np.linspace(-0.05, 1.05, 110001)
+    values = curve(car, soc)
+    return soc, np.concatenate([[0.0], np.cumsum(0.5 * (values[1:] + values[:-1]) * np.diff(soc))])
+
+
+def chemical_energy_j(car, channels):
+    """Open-circuit energy the pack gave up over the lap: Q times the integral of U_oc(SOC) dSOC between the
+    SOC at the start and at the end (coulomb counting: I dt = -Q dSOC), from the SOC states alone."""
+    soc, f = _antiderivative(car, battery.open_circuit_voltage)
+    charge_c = 3600.0 * battery.pack_capacity_ah(car)
+    return charge_c * float(np.interp(channels["soc"][0], soc, f) - np.interp(channels["soc"][-1], soc, f))
+
+
+def reversible_heat_j(car, channels):
+    """The integral of Q_2 = -I T dU_oc/dT over the lap, as Q times the integral of T dU_oc/dT(SOC) dSOC
+    along the SOC path (I dt = -Q dSOC), node to node: no time quadrature."""
+    soc, f = _antiderivative(car, battery.entropic_coefficient)
+    t_k = channels["t_batt_c"] + 273.15
+    rise = np.diff(np.interp(channels["soc"], soc, f))
+    return 3600.0 * battery.pack_capacity_ah(car) * float(np.sum(0.5 * (t_k[1:] + t_k[:-1]) * rise))
+
+
 @pytest.mark.parametrize("name", ["free", "cap90", "cap80", "soc50", "power250", "dtcap", "dtcap_soc30"])
-def test_integrals_close(laps, name):
+def test_integrals_close(problem, laps, name):
+    """The lap time, energy and temperature rise against integrals that use neither the collocation
+    quadrature nor the state they check.  Each tolerance is a few times the largest agreement measured over
+    these laps and below what the trapezoid rule on the same nodes gives instead of the Radau weights (0.3 %
+    on t_f, 3e-5 to 6e-4 on the energy balance, 2e-3 to 1e-2 on the temperature rise)."""
     sol = laps[name]
     _ok(sol)
     c = sol.channels
-    # Lap time t_f is the integral of S_f ds (eq. 5).
-    assert c["t"][-1] == pytest.approx(sol.integrate_s(c["sf"]), rel=1e-9)
-    # Net RESS energy state equals the integral of RESS power over time (collocation accuracy).
-    assert c["energy_j"][-1] == pytest.approx(sol.integrate_t(c["power_ress"]), rel=2e-3, abs=2e3)
-    # Temperature rise equals the heat balance over the thermal mass (eq. 43).
-    heat_j = sol.integrate_t(c["q_irr"] + c["q_rev"] - c["q_cool"])
-    car = load_car("gen2")
-    assert sol.delta_t_k == pytest.approx(heat_j / thermal_mass_jk(car), rel=2e-3, abs=1e-4)
+    car = problem.car
+    # Lap time t_f = integral of S_f ds (eq. 4-5) is the time along the car's path at its speed (agrees to
+    # 2.4e-4).
+    assert sol.lap_time_s == pytest.approx(lap_time_along_the_path(problem.track, c), rel=1e-3)
+    # The pack's energy balance: the open-circuit energy released (from the SOC states and U_oc(SOC)) is the
+    # net RESS energy (the energy state) plus the Joule heat I^2 R (agrees to 3.3e-6).
+    released_j = chemical_energy_j(car, c)
+    joule_j = sol.integrate_t(c["q_irr"])
+    assert c["energy_j"][-1] + joule_j == pytest.approx(released_j, rel=1e-5)
+    # The heat balance (eq. 43): the temperature rise is the Joule heat (from the energy balance), the
+    # reversible heat (along the SOC path) less the cooling (smooth: a spline in time) over the thermal mass
+    # (agrees to 3.5e-5).
+    cooling_j = CubicSpline(c["t"], c["q_cool"]).integrate(0.0, c["t"][-1])
+    heat_j = (released_j - c["energy_j"][-1]) + reversible_heat_j(car, c) - cooling_j
+    assert sol.delta_t_k == pytest.approx(heat_j / thermal_mass_jk(car), rel=2e-4)
 
 
 @pytest.mark.parametrize("name", ["free", "cap90", "cap80", "dtcap", "power250"])
@@ -148,17 +203,35 @@ def test_more_power_is_faster(laps):
 def test_without_thermal_cap_the_lap_does_not_depend_on_soc_or_temperature(laps):
     free, other = laps["free"], laps["soc50"]
     assert other.lap_time_s == pytest.approx(free.lap_time_s, rel=5e-4)
-    # ... but the battery does: more heat at half charge (higher resistance) from a warmer start.
+    # ... but the battery does.  At half charge the open-circuit voltage is lower (R(SOC) is not higher
+    # there), so the same RESS power takes more current and makes more Joule heat I^2 R: by the quasi-static
+    # ratio (U_oc,full / U_oc,half)^2 R_half / R_full of the lap means, within 5 % (the R I^2 term of the
+    # current is larger at the lower voltage).
     assert other["soc"][0] == pytest.approx(0.5)
     assert other["t_batt_c"][0] == pytest.approx(35.0)
+    assert other.energy_kwh == pytest.approx(free.energy_kwh, rel=1e-3)
+    joule_free, joule_half = (sol.integrate_t(sol["q_irr"]) for sol in (free, other))
+    expected = (free["ocv"].mean() / other["ocv"].mean()) ** 2 * other["resistance"].mean() / free["resistance"].mean()
+    assert joule_half / joule_free == pytest.approx(expected, rel=0.05)
+    assert joule_half > 1.1 * joule_free
+    # From the warmer start (35 degC in 25 degC air) the cooling carries more heat away.
+    assert other.integrate_t(other["q_cool"]) > 5 * free.integrate_t(free["q_cool"])
 
 
 def test_binding_thermal_cap_slows_the_lap_and_depends_on_soc(laps):
     free, dtcap, low_soc = laps["free"], laps["dtcap"], laps["dtcap_soc30"]
     assert dtcap.delta_t_k == pytest.approx(0.6 * free.delta_t_k, rel=1e-3)
     assert dtcap.lap_time_s > free.lap_time_s
-    # Low SOC: higher resistance, more heat per kWh, so the same cap costs more time.
-    assert low_soc.lap_time_s != pytest.approx(dtcap.lap_time_s, rel=1e-4)
+    # Low SOC: a lower open-circuit voltage, more current per kW and so more heat per kWh used; the same
+    # cap (binding in both) then allows less energy and costs more time.
+    assert low_soc.delta_t_k == pytest.approx(dtcap.delta_t_k, rel=1e-3)
+
+    def heat_per_kwh(sol):
+        return sol.integrate_t(sol["q_irr"] + sol["q_rev"]) / sol.energy_kwh
+
+    assert heat_per_kwh(low_soc) > heat_per_kwh(dtcap)
+    assert low_soc.energy_kwh < dtcap.energy_kwh
+    assert low_soc.lap_time_s > dtcap.lap_time_s * (1 + 1e-3)
 
 
 def test_collocated_trajectory_against_an_independent_implicit_integration(problem, laps):

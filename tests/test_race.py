@@ -7,10 +7,10 @@ import math
 import pytest
 from race_synthetic import race_spec, synthetic_surrogate
 
-from fe_strategy.analysis.race import PlanState, plan_race_dp, uniform_curve
-from fe_strategy.analysis.raceplan import plan_race
-from fe_strategy.analysis.surrogate import SurrogateDomainError
 from fe_strategy.errors import UserError
+from fe_strategy.strategy.race import PlanState, RacePlan, compare_uniform, plan_race_dp, uniform_curve
+from fe_strategy.strategy.stint_plan import plan_race
+from fe_strategy.strategy.surrogate import SurrogateDomainError
 
 # The DP fixes the structure, the polish the energies: a coarse grid is enough (fast tests).
 COARSE = {"energy_step_kwh": 0.1, "temperature_step_k": 2.0}
@@ -134,3 +134,15 @@ def test_temperature_limit_is_respected_on_every_lap(sur, free_plan):
     limit = free_plan.peak_t_batt_c - 3.0
     tight = plan_race_dp(race_spec(t_batt_limit_c=limit), sur, **COARSE)
     assert all(lp.t_batt_end_c <= limit + 1e-9 for lp in tight.plan)
+
+
+def test_compare_uniform_on_the_same_surrogate(sur, free_plan):
+    # With no limit binding the DP plan is the uniform plan: the same laps, the same time within the polish's
+    # tolerance, and the uniform plan on the modelled pack stays inside the SOC floor and the limit.
+    assert isinstance(free_plan, RacePlan)
+    uni = compare_uniform(race_spec(), sur, free_plan)
+    assert uni["delta_laps"] == 0 and abs(uni["delta_race_time_s"]) < 0.05
+    on_pack = uni["uniform_on_the_pack"]
+    assert on_pack["laps_evaluated"] == uni["laps"]
+    assert on_pack["below_floor_from_lap"] is None and on_pack["above_limit_from_lap"] is None
+    assert all(set(d) == {"lap", "laps", "why"} for d in uni["differences"])

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 import fe_strategy.cli.raceplan  # noqa: F401  (registers race-plan until the lead adds it to _register)
-from fe_strategy.analysis.fit import EnergyCurve, write_fit
-from fe_strategy.analysis.raceplan import (
+from fe_strategy.cli import main
+from fe_strategy.errors import UserError
+from fe_strategy.strategy.energy_curve import EnergyCurve, write_fit
+from fe_strategy.strategy.stint_plan import (
     STRICT_MARGIN_S,
     crossing_time_s,
     lap_time_window_s,
@@ -18,8 +20,6 @@ from fe_strategy.analysis.raceplan import (
     plan_race_with_stop,
     race_window_ok,
 )
-from fe_strategy.cli import main
-from fe_strategy.errors import UserError
 
 GEN2 = (2.717, -20.53, 64.13, -97.43, 139.6)  # eq. 54a
 GEN3 = (3.063, -22.32, 67.24, -100.1, 138.3)  # sec. 4.4
@@ -342,7 +342,7 @@ def test_the_paper_report_plans_the_stop_over_the_same_45_minute_race(gen3):
     """The batch report's with-stop plan (eq. 55) is the same race as its no-stop plan: 45 minutes, a
     4 kWh / 30 s stop.  (Passed positionally, the pit energy and time once became a 4-minute race plus 30
     laps, which still gave the paper's numbers on its printed curve.)"""
-    from fe_strategy.analysis.report import _plans
+    from fe_strategy.report.paper import _plans
 
     no_stop, stop = _plans(gen3)
     assert stop.duration_min == no_stop.duration_min == 45.0 and stop.extra_laps == no_stop.extra_laps == 0

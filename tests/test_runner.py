@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -87,7 +88,18 @@ def test_changing_a_case_or_the_car_changes_the_hash_and_resolves(fake_problem, 
     fake_problem.calls.clear()
     run = run_study(study, out, force=True)
     assert len(fake_problem.calls) == 5 and run.reused == []
-    assert all(warm is None for _, warm in fake_problem.calls[:1])  # --force trusts nothing old
+    # --force trusts nothing old, not even as a start: the first solve is cold (a stored solution of the same
+    # case would be its nearest start), and every later one starts from another case solved before it in
+    # this run, never from its own stored solution.
+    solved = [dataclasses.asdict(c) for c, _ in fake_problem.calls]  # a start's conditions come as a dict
+    starts = [w for _, w in fake_problem.calls]
+    assert starts[0] is None
+    for k, warm in enumerate(starts[1:], start=1):
+        assert warm is not None and warm != solved[k] and warm in solved[:k], k
+    stored = {s.case_id: s for s in run.summaries}
+    order = run.solved
+    assert stored[order[0]].warm_start_from == ""
+    assert all(stored[cid].warm_start_from in order[:k] for k, cid in enumerate(order) if k), order
 
     fake_problem.calls.clear()
     run_study(study, out, mesh_intervals=12)  # another mesh: other hashes, everything solved again
@@ -256,10 +268,17 @@ def test_workers_2_gives_the_serial_results(cli, fake_problem, write_study, tmp_
             assert fa[f"cases/{cid}"].attrs["spec_hash"] == fb[f"cases/{cid}"].attrs["spec_hash"]
     # Three chains of at most two cases: three cold starts, whichever the number of workers.
     assert sum(r["warm_start_from"] is None for r in a.values()) == 3
-    # The path dependence is real: a warm-started lap is slower than the cold one it came from.
-    warm = [r for r in a.values() if r["warm_start_from"] is not None and a[r["warm_start_from"]]["energy_cap_kwh"]
-            == r["energy_cap_kwh"]]
-    assert all(r["lap_time_s"] > a[r["warm_start_from"]]["lap_time_s"] for r in warm)
+    # The path dependence is real, so agreeing means running the same chains: every case solved cold on its
+    # own gives the cold-started cases' laps and another (slower) lap for each warm-started one.
+    alone = {s.case_id: s for s in run_study(study, tmp_path / "alone.h5", chain_cases=1).summaries}
+    assert all(not s.warm_start_from for s in alone.values())
+    warm = [cid for cid, r in a.items() if r["warm_start_from"] is not None]
+    assert len(warm) == 2
+    for cid, r in a.items():
+        if cid in warm:
+            assert r["lap_time_s"] > alone[cid].lap_time_s * (1 + 5e-4), cid
+        else:
+            assert r["lap_time_s"] == pytest.approx(alone[cid].lap_time_s, rel=1e-12), cid
 
 
 def test_process_backend_reports_a_dead_worker():

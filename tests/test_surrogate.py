@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from conftest import FakeLapProblem
 
-from fe_strategy.analysis.surrogate import SurrogateDomainError, TensorPoly, build_surrogate, read_surrogate
+from fe_strategy.strategy.surrogate import SurrogateDomainError, TensorPoly, read_surrogate
+from fe_strategy.strategy.surrogate_build import build_surrogate
 
 RACE = """\
 name = "t"
@@ -45,6 +46,8 @@ def test_build_resumes_fits_and_checks_domain(race_file, tmp_path, fake_problem)
     assert first.solved > 0 and not first.failed
     again = build_surrogate(race_file, out, problem_factory=FakeLapProblem)
     assert again.solved == 0 and again.reused == first.solved          # resumable: nothing solved twice
+    # A rebuild on the stored laps is a refit: the same models, number for number.
+    assert json.loads(again.surrogate.to_json())["models"] == json.loads(first.surrogate.to_json())["models"]
     sur = read_surrogate(out)
     errors = sur.errors()["race"]
     assert {"lap_time_s", "energy_kwh", "delta_t_k", "delta_soc"} <= set(errors)
@@ -113,10 +116,11 @@ def _synthetic_trace(energy_kwh: float, n: int = 240):
 def test_physics_fit_reproduces_a_battery_integration():
     # The temperature rise and SOC drop of eq. 43-50 integrated along synthetic lap traces, fitted by
     # PhysicsFit, must be reproduced to rms < 0.1 K / max < 0.3 K on the grid and at points off the grid.
-    from fe_strategy.analysis.surrogate import BatteryModel, PhysicsFit, _curve_table
-    from fe_strategy.cars import load_car
+    from fe_strategy.data.cars import load_car
+    from fe_strategy.strategy.battery_integrator import BatteryIntegrator
+    from fe_strategy.strategy.surrogate_fit import PhysicsFit, pack_curve_table
 
-    battery = BatteryModel(load_car("gen2"), 25.0)
+    battery = BatteryIntegrator(load_car("gen2"), 25.0)
     energies = np.linspace(1.2, 2.0, 6)
     soc = np.array([0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.85, 1.0])
     temp = np.array([25.0, 40.0, 55.0, 70.0])
@@ -124,7 +128,7 @@ def test_physics_fit_reproduces_a_battery_integration():
     dT, dS = zip(*(battery.integrate(*_synthetic_trace(e), S, T) for e in energies), strict=True)
     dT, dS = np.array(dT), np.array(dS)
     assert dT.max() - dT.min() > 8.0           # the rise is steep near empty: a real test of the structure
-    curves = _curve_table(battery)
+    curves = pack_curve_table(battery)
     fit_s = PhysicsFit.fit("m.delta_soc", "delta_soc", energies, soc, temp, dS, curves)
     fit_t = PhysicsFit.fit("m.delta_t_k", "delta_t_k", energies, soc, temp, dT, curves, fit_s)
     assert fit_t.rmse < 0.1 and fit_t.max_error < 0.3

@@ -130,3 +130,37 @@ def test_console_script_exit_code_and_no_traceback(tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip().count("\n") == 0 and res.stderr.startswith("error: ")
     assert "Traceback" not in res.stderr
+
+
+def test_a_stray_toml_beside_the_data_is_skipped_even_if_not_utf8(capsys, tmp_path):
+    """Only <stem>.toml, or a TOML whose 'data' names the file, is a data file's sidecar: a study, another
+    file's sidecar or a file that is not even UTF-8 in the same folder is not read as one."""
+    data = tmp_path / "loop.csv"
+    data.write_text(csv_text(circle_rows()))
+    (tmp_path / "notes.toml").write_bytes(b'name = "caf\xe9"\n')  # Latin-1, not UTF-8
+    (tmp_path / "other.toml").write_text('data = "elsewhere.csv"\n')  # another file's (broken) sidecar
+    code, out, err = run(capsys, "track", "info", str(data), "--json")
+    assert code == 0, err
+    assert err == "" and json.loads(out)["length_m"] == pytest.approx(2 * math.pi * 50.0, rel=2e-3)
+    # A TOML under another name whose 'data' names the file is its sidecar: its width is used.
+    (tmp_path / "meta.toml").write_text('data = "loop.csv"\nsource = "test"\nlicence = "CC0"\n'
+                                        '[width]\ntotal_m = 7.0\nreason = "test"\n')
+    data.write_text("# x_m,y_m\n" + "".join(f"{x:.4f},{y:.4f}\n" for x, y in circle_rows()))  # no widths
+    code, out, err = run(capsys, "track", "info", str(data), "--json")
+    assert code == 0, err
+    assert json.loads(out)["width_mean_m"] == pytest.approx(7.0)
+
+
+def test_the_files_own_sidecar_not_utf8_is_one_line_and_exit_2(capsys, tmp_path):
+    data = tmp_path / "loop.csv"
+    data.write_text(csv_text(circle_rows()))
+    (tmp_path / "loop.toml").write_bytes(b'data = "loop.csv"\nsource = "caf\xe9"\nlicence = "CC0"\n')
+    code, out, err = run(capsys, "track", "info", str(data))
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err + out, err
+    assert lines[0].startswith(f"error: {tmp_path / 'loop.toml'}: ") and "UTF-8" in lines[0]
+    # The same through the console script, in a fresh interpreter.
+    res = subprocess.run([sys.executable, "-c", "from fe_strategy.cli import main; main()", "track", "info",
+                          str(data)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and res.stderr.strip() == lines[0] and "Traceback" not in res.stderr

@@ -8,9 +8,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from fe_strategy.analysis.fit import EnergyCurve
-from fe_strategy.analysis.raceplan import RacePlan, plan_from_options
-from fe_strategy.cli import app
+from fe_strategy.cli.app import app
+from fe_strategy.strategy.energy_curve import EnergyCurve
+from fe_strategy.strategy.stint_plan import StintPlan, plan_from_options
 
 # Numbers are taken as text and checked by the analysis module, so that a bad value gives the
 # project's one-line error rather than click's usage box.
@@ -67,7 +67,7 @@ def race_plan(
     _print_plan(plan, before, after)
 
 
-def _stints_text(plan: RacePlan) -> str:
+def _stints_text(plan: StintPlan) -> str:
     if not plan.has_stop:
         return f"{plan.laps} x {plan.energy_per_lap_kwh:.4f} kWh"
     first, second = plan.stints
@@ -78,14 +78,14 @@ def _stints_text(plan: RacePlan) -> str:
     )
 
 
-def _lap_times_text(plan: RacePlan) -> str:
+def _lap_times_text(plan: StintPlan) -> str:
     if not plan.has_stop:
         return f"{plan.lap_time_s:.3f}"
     first, second = plan.stints
     return f"{plan.lap_time_s:.3f} (mean)\n{first.lap_time_s:.3f} / {second.lap_time_s:.3f}"
 
 
-def _print_plan(plan: RacePlan, before: EnergyCurve, after: EnergyCurve | None) -> None:
+def _print_plan(plan: StintPlan, before: EnergyCurve, after: EnergyCurve | None) -> None:
     console = Console()
     extra = f" + {plan.extra_laps} lap{'s' if plan.extra_laps > 1 else ''}" if plan.extra_laps else ""
     table = Table(title=f"Race plan: {plan.energy_kwh:g} kWh, {plan.duration_min:g} min{extra}")

@@ -4,6 +4,12 @@ Lumped battery + coolant thermal mass; heat = irreversible I^2 R(SOC) plus rever
 -I T_b dU_oc/dT(SOC) (eq. 46 as printed: I > 0 discharging, T_b in kelvin); cooling by a
 speed-dependent combined coefficient h_comb(V) A_b (eq. 50).  Curves against SOC are cubic
 B-spline interpolants of ``cars/battery_curves.csv`` (C2: no kinks for the optimiser).
+
+Every function takes CasADi symbols (the optimal control problem) or numbers.  On numpy arrays or
+numpy scalars the functions take a numpy path (the lap surrogate integrates this same model along
+solved laps): the algebra is the same, a curve is the spline sampled at ``NUMPY_CURVE_POINTS`` SOCs
+and interpolated linearly (``curve_samples``), and the cooling coefficient is CasADi's arithmetic
+evaluated on the numbers.  Python floats alone keep the CasADi path.
 """
 
 from __future__ import annotations
@@ -11,9 +17,18 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from fe_strategy.cars import Car
+from fe_strategy.data.cars import Car
+
+#: SOCs at which the numpy path samples a curve's spline, spanning its table; linear in between
+#: (docs/decisions.md, "How does the numpy battery path evaluate the SOC curves?").
+NUMPY_CURVE_POINTS = 4001
+
+#: Cars whose sampled curves are kept by identity (``car.battery_table`` reads the curve file on each access).
+CAR_CACHE_SIZE = 16
 
 _CURVES: dict[tuple, ca.Function] = {}
+_SAMPLES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_CAR_SAMPLES: dict[int, tuple[Car, dict]] = {}
 
 
 def _curve(car: Car, key: str) -> ca.Function:
@@ -24,19 +39,61 @@ def _curve(car: Car, key: str) -> ca.Function:
     return _CURVES[cache_key]
 
 
+_CASADI_TYPES = (ca.SX, ca.MX, ca.DM)
+_NUMPY_TYPES = (np.ndarray, np.generic)
+
+
+def _on_numpy(*values) -> bool:
+    """True for the numpy path: some value is a numpy array or scalar and none is a CasADi type."""
+    numpy = False
+    for v in values:
+        if isinstance(v, _CASADI_TYPES):
+            return False
+        numpy = numpy or isinstance(v, _NUMPY_TYPES)
+    return numpy
+
+
+def curve_samples(car: Car, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(SOC, value): the spline of curve ``key`` (a column of the car's battery table) evaluated at
+    NUMPY_CURVE_POINTS SOCs from the table's first to its last SOC; the numpy path's look-up table."""
+    entry = _CAR_SAMPLES.get(id(car))
+    if entry is None:        # a Car is frozen; the entry holds it, so its id is not reused while cached
+        if len(_CAR_SAMPLES) >= CAR_CACHE_SIZE:
+            _CAR_SAMPLES.clear()
+        entry = _CAR_SAMPLES[id(car)] = (car, {})
+    per_car = entry[1]
+    if key not in per_car:
+        table = car.battery_table
+        cache_key = (key, table["soc"].tobytes(), table[key].tobytes())
+        if cache_key not in _SAMPLES:
+            soc = np.linspace(float(table["soc"][0]), float(table["soc"][-1]), NUMPY_CURVE_POINTS)
+            _SAMPLES[cache_key] = (soc, np.asarray(_curve(car, key)(soc.reshape(1, -1))).ravel())
+        per_car[key] = _SAMPLES[cache_key]
+    return per_car[key]
+
+
+def _curve_at(car: Car, key: str, soc):
+    """Curve ``key`` at ``soc``.  The numpy path holds the end values beyond the table (np.interp) where the
+    spline would extrapolate its end cubic: a lap started at SOC 0 runs below the table."""
+    if isinstance(soc, _NUMPY_TYPES):
+        grid, values = curve_samples(car, key)
+        return np.interp(soc, grid, values)
+    return _curve(car, key)(soc)
+
+
 def open_circuit_voltage(car: Car, soc):
     """U_oc_b(SOC), pack, V (fig. A3; pack = series x cell)."""
-    return _curve(car, "ocv_v")(soc)
+    return _curve_at(car, "ocv_v", soc)
 
 
 def resistance(car: Car, soc, resistance_scale=1.0):
     """R(SOC), ohmic + polarisation, pack, ohm (eq. 45-46, fig. A4), times a scale (sec. 4.3.3)."""
-    return resistance_scale * _curve(car, "r_ohm")(soc)
+    return resistance_scale * _curve_at(car, "r_ohm", soc)
 
 
 def entropic_coefficient(car: Car, soc):
     """dU_oc/dT(SOC), pack, V/K (eq. 46, fig. A2)."""
-    return _curve(car, "dudt_v_per_k")(soc)
+    return _curve_at(car, "dudt_v_per_k", soc)
 
 
 def max_power_w(u_oc, r_ohm):
@@ -50,6 +107,8 @@ def current_a(power_w, u_oc, r_ohm):
     charging).  The root is guarded so that an optimiser iterate beyond U_oc^2/4R stays finite; the
     optimal control problem constrains P below that limit."""
     disc = u_oc * u_oc - 4.0 * r_ohm * power_w
+    if _on_numpy(power_w, u_oc, r_ohm):
+        return 2.0 * power_w / (u_oc + np.sqrt(np.maximum(disc, 1e-4 * u_oc * u_oc)))
     disc = ca.fmax(disc, 1e-4 * u_oc * u_oc)
     return 2.0 * power_w / (u_oc + ca.sqrt(disc))
 
@@ -69,6 +128,10 @@ def cooling_coefficient_wk(car: Car, speed_ms, cooling_scale=None):
 
     The speed is floored smoothly near zero so the derivative of V^0.8 stays finite at rest.
     """
+    if _on_numpy(speed_ms):
+        # CasADi's arithmetic on the numbers (numpy's vectorised power differs from it in the last bit).
+        value = cooling_coefficient_wk(car, ca.DM(np.asarray(speed_ms, dtype=float)), cooling_scale)
+        return np.asarray(value).reshape(np.shape(speed_ms))
     c = car.cooling
     scale = c.cooling_scale if cooling_scale is None else cooling_scale
     speed = ca.sqrt(speed_ms * speed_ms + 0.01)
@@ -78,7 +141,13 @@ def cooling_coefficient_wk(car: Car, speed_ms, cooling_scale=None):
 
 def cooling_heat_w(car: Car, speed_ms, t_batt_k, t_ambient_k, cooling_scale=None):
     """Q_ht = h_comb(V) A_b (T_b - T_amb): convection and linearised radiation (eq. 47-50)."""
-    return cooling_coefficient_wk(car, speed_ms, cooling_scale) * (t_batt_k - t_ambient_k)
+    return cooling_heat_from_coefficient_w(cooling_coefficient_wk(car, speed_ms, cooling_scale), t_batt_k,
+                                           t_ambient_k)
+
+
+def cooling_heat_from_coefficient_w(cooling_wk, t_batt_k, t_ambient_k):
+    """Q_ht = h_comb A_b (T_b - T_amb) for a coefficient h_comb A_b already evaluated (W/K), eq. 50."""
+    return cooling_wk * (t_batt_k - t_ambient_k)
 
 
 def thermal_mass_jk(car: Car) -> float:

@@ -25,7 +25,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fe_strategy.errors import UserError
-from fe_strategy.spec import STUDY_NAME_RE, _validation_error
+from fe_strategy.study.spec import STUDY_NAME_RE, _validation_error
 
 __all__ = ["AttackSpec", "DPSpec", "EventSpec", "FanboostSpec", "FastChargeSpec", "RaceRules", "RaceSpec",
            "SurrogateSpec", "load_race", "parse_race"]

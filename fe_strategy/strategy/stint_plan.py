@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fe_strategy.analysis.fit import EDGE_TOL_KWH, EnergyCurve, read_fit
 from fe_strategy.errors import UserError
+from fe_strategy.strategy.energy_curve import EDGE_TOL_KWH, EnergyCurve, read_fit
 
 DEFAULT_DURATION_MIN = 45.0
 DEFAULT_PIT_ENERGY_KWH = 4.0
@@ -58,7 +58,7 @@ class Stint:
 
 
 @dataclass(frozen=True)
-class RacePlan:
+class StintPlan:
     """A race plan.  With a stop, energy per lap and lap time are race averages (pit time excluded)."""
 
     laps: int
@@ -74,7 +74,7 @@ class RacePlan:
     pit_energy_kwh: float | None = None
     delta_vs_no_stop_s: float | None = None
     laps_vs_no_stop: int | None = None      # laps with the stop minus laps without it
-    no_stop: RacePlan | None = None
+    no_stop: StintPlan | None = None
     notes: tuple[str, ...] = field(default=())
 
     @property
@@ -217,7 +217,7 @@ def _held_at_top_note(curve: EnergyCurve, stint: Stint, unused_kwh: float, where
     )
 
 
-def _crossings_s(plan: RacePlan) -> list[float]:
+def _crossings_s(plan: StintPlan) -> list[float]:
     if not plan.has_stop:
         return [crossing_time_s(j, plan.laps, plan.lap_time_s, 0.0, 0.0) for j in range(1, plan.laps + 1)]
     first, second = plan.stints
@@ -227,7 +227,7 @@ def _crossings_s(plan: RacePlan) -> list[float]:
     ]
 
 
-def _verify(plan: RacePlan, duration_s: float, energy_kwh: float) -> None:
+def _verify(plan: StintPlan, duration_s: float, energy_kwh: float) -> None:
     # The search builds plans from these constraints; checking the result against the equations
     # themselves guards the bookkeeping (bands, budgets) behind it.
     stints = list(plan.stints) or [Stint(plan.laps, plan.energy_per_lap_kwh, plan.lap_time_s)]
@@ -320,7 +320,7 @@ def _too_little_energy(
 
 def _plan_no_stop(
     curve: EnergyCurve, energy_kwh: float, duration_min: float, extra_laps: int
-) -> RacePlan | None:
+) -> StintPlan | None:
     duration_s = duration_min * 60.0
     # Laps first: the first lap count from the top that admits a lap time is the most laps.
     for laps in range(_max_laps([curve], duration_s, extra_laps), extra_laps, -1):
@@ -330,7 +330,7 @@ def _plan_no_stop(
             continue
         stint = Stint(laps, lap.energy_kwh, lap.lap_time_s)
         note = _held_at_top_note(curve, stint, energy_kwh - laps * lap.energy_kwh, "")
-        plan = RacePlan(
+        plan = StintPlan(
             laps=laps,
             energy_per_lap_kwh=lap.energy_kwh,
             lap_time_s=lap.lap_time_s,
@@ -348,7 +348,7 @@ def _plan_no_stop(
 
 def plan_race(
     curve: EnergyCurve, energy_kwh: float, duration_min: float = DEFAULT_DURATION_MIN, extra_laps: int = 0
-) -> RacePlan:
+) -> StintPlan:
     """Most laps, then shortest race, without a stop (eq. 54b).
 
     Maximise ``n`` subject to ``n E_p <= E_race`` and ``T < n t_lap(E_p) <= T + t_lap`` (window
@@ -509,7 +509,7 @@ def plan_race_with_stop(
     pit_energy_kwh: float = DEFAULT_PIT_ENERGY_KWH,
     pit_time_s: float = DEFAULT_PIT_TIME_S,
     curve_after: EnergyCurve | None = None,
-) -> RacePlan:
+) -> StintPlan:
     """Most laps, then shortest race, with one fast-charge stop (eq. 55), compared with no stop (eq. 54b).
 
     Maximise ``n1 + n2`` (both >= 1) subject to ``n1 E_p1 + n2 E_p2 <= E_race + E_pit``,
@@ -557,7 +557,7 @@ def plan_race_with_stop(
                      f"{'s' if abs(total_laps - no_stop.laps) > 1 else ''}: {total_laps} laps with it against "
                      f"{no_stop.laps} without, so {'do not stop' if fewer else 'stop'} (the race-time difference "
                      "compares races of different lengths).")
-    plan = RacePlan(
+    plan = StintPlan(
         laps=total_laps,
         energy_per_lap_kwh=used / total_laps,
         lap_time_s=(n1 * best.lap1.lap_time_s + n2 * best.lap2.lap_time_s) / total_laps,
@@ -648,7 +648,7 @@ def plan_from_options(
     pit_energy_kwh=None,
     pit_time_s=None,
     curve_after: str | Path | None = None,
-) -> tuple[RacePlan, EnergyCurve, EnergyCurve | None]:
+) -> tuple[StintPlan, EnergyCurve, EnergyCurve | None]:
     """The ``race-plan`` command: (plan, curve, curve after the stop) from command-line values."""
     if energy_kwh is None:
         raise UserError("--energy-kwh is required: the race energy in kWh (e.g. 52 for Gen2, 51 for Gen3)")

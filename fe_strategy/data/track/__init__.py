@@ -15,7 +15,15 @@ from pathlib import Path
 import numpy as np
 
 from fe_strategy.data.track.analytic import GENERATORS, clothoid_loop
-from fe_strategy.data.track.io import DATA_SUFFIXES, RawTrace, Sidecar, read_data, read_sidecar
+from fe_strategy.data.track.io import (
+    DATA_SUFFIXES,
+    RawTrace,
+    Sidecar,
+    read_data,
+    read_sidecar,
+    read_toml,
+    sidecar_data_name,
+)
 from fe_strategy.data.track.model import CORNER_CURVATURE_PER_M, GRID_STEP_M, Corner, Track, find_crossing
 from fe_strategy.data.track.smoothing import fit_closed_curve, project_to_curve, resample_by_arc_length
 from fe_strategy.errors import UserError
@@ -93,19 +101,23 @@ def _resolve(name_or_path: str | Path) -> tuple[Sidecar | None, Path | None]:
 
 
 def _find_sidecar(data: Path) -> Sidecar | None:
-    """The sidecar TOML beside a data file: <stem>.toml, else any TOML there whose 'data' names it."""
+    """The sidecar TOML of a data file: <stem>.toml beside it, else a TOML there whose 'data' names it.
+
+    A problem with either is the user's to fix and raised.  Any other TOML in the folder (a study, a
+    sidecar of another file, something not UTF-8 or not TOML) is someone else's and skipped unread.
+    """
     own = data.with_suffix(".toml")
-    for cand in [own] + sorted(p for p in data.parent.glob("*.toml") if p != own):
-        if not cand.is_file():
-            continue
-        try:
-            sidecar = read_sidecar(cand)
-        except UserError:
-            if cand == own:
-                raise  # the file's own sidecar is broken: say so rather than ignore it
-            continue  # an unrelated TOML in the same folder
+    if own.is_file():
+        sidecar = read_sidecar(own)  # the file's own sidecar: broken is an error, not "no sidecar"
         if sidecar.data == data:
             return sidecar
+    for cand in sorted(p for p in data.parent.glob("*.toml") if p != own and p.is_file()):
+        try:
+            name = sidecar_data_name(read_toml(cand))
+        except UserError:
+            continue  # unreadable, so it cannot name this file: not its sidecar
+        if name is not None and (cand.parent / name).resolve() == data:
+            return read_sidecar(cand)
     return None
 
 

@@ -8,6 +8,11 @@ linear clothoid ramp would leave kinks in dC/ds).  Because int_0^1 S = 1/2, a ra
 arc) / R.  The loop is closed by construction: heading depends only on the corners, so the end
 point is linear in the straight lengths, and the two straights marked ``close = true`` are solved
 for exactly.
+
+A corner may have ``transition_m = 0`` (no ramps) where its neighbours have the same curvature, so
+that C stays continuous; a loop that closes by itself needs no ``close = true`` straights.  A single
+corner of 360 deg with no ramps is a circle of constant curvature (the steady-cornering reference of
+``tests/test_references.py``).
 """
 
 from __future__ import annotations
@@ -59,17 +64,30 @@ def _pieces(path: Path, params: dict) -> list[_Piece]:
             pieces.append(_Piece(0.0 if close else num("length_m"), 0.0, 0.0, close))
         elif kind == "corner":
             theta = math.radians(num("angle_deg", positive=False))
-            radius, ramp = num("radius_m"), num("transition_m")
+            radius = num("radius_m")
+            ramp = num("transition_m", positive=False)
+            if ramp < 0:
+                raise UserError(f"{where(path, f'{label}.transition_m')}: must be >= 0, got {ramp}")
             arc = abs(theta) * radius - ramp
             if arc < 0 or theta == 0:
                 raise UserError(f"{where(path, label)}: transition_m {ramp} is longer than the corner allows "
                                 f"(|angle| x radius = {abs(theta) * radius:.1f} m); shorten it")
             c = math.copysign(1.0 / radius, theta)
-            pieces += [_Piece(ramp, 0.0, c), _Piece(arc, c, c), _Piece(ramp, c, 0.0)]
+            if ramp > 0:
+                pieces += [_Piece(ramp, 0.0, c), _Piece(arc, c, c), _Piece(ramp, c, 0.0)]
+            else:
+                pieces.append(_Piece(arc, c, c))
         else:
             raise UserError(f"{where(path, f'{label}.kind')}: '{kind}' is not allowed; use 'straight' or "
                             "'corner'")
-    return [p for p in pieces if p.length_m > 0 or p.close]
+    pieces = [p for p in pieces if p.length_m > 0 or p.close]
+    for i, p in enumerate(pieces):  # C continuous around the loop (a corner without ramps needs it)
+        nxt = pieces[(i + 1) % len(pieces)]
+        if abs(p.c1 - nxt.c0) > 1e-12:
+            raise UserError(f"{where(path, 'analytic.segments')}: the curvature jumps from {p.c1:.6g} to "
+                            f"{nxt.c0:.6g} 1/m; give transition_m > 0 on a corner next to a straight or a "
+                            "corner of another radius")
+    return pieces
 
 
 def _heading_in(p: _Piece, psi0: float, ds: np.ndarray) -> np.ndarray:
@@ -95,7 +113,7 @@ def clothoid_loop(path: Path, params: dict, grid_step_m: float):
     """Build the circuit; returns (length_m, x, y, psi) sampled at n uniform arc-length points."""
     pieces = _pieces(path, params)
     closers = [i for i, p in enumerate(pieces) if p.close]
-    if len(closers) != 2:
+    if len(closers) not in (0, 2):
         raise UserError(f"{where(path, 'analytic.segments')}: mark exactly two straights with close = true "
                         f"(their lengths are solved to close the loop); found {len(closers)}")
     turning = sum(0.5 * (p.c0 + p.c1) * p.length_m for p in pieces)
@@ -108,6 +126,12 @@ def clothoid_loop(path: Path, params: dict, grid_step_m: float):
         headings.append(psi)
         psi += 0.5 * (p.c0 + p.c1) * p.length_m
     fixed = sum(_displacement(p, h) for p, h in zip(pieces, headings, strict=True))
+    if not closers:
+        gap = float(np.hypot(*fixed))
+        if gap > 1e-6:
+            raise UserError(f"{where(path, 'analytic.segments')}: the segments end {gap:.3g} m from the start; "
+                            "mark two straights with close = true (their lengths are solved to close the loop)")
+        return _sample(pieces, headings, grid_step_m)
     A = np.column_stack([[math.cos(headings[i]), math.sin(headings[i])] for i in closers])
     if abs(np.linalg.det(A)) < 1e-6:
         raise UserError(f"{where(path, 'analytic.segments')}: the two close = true straights are parallel; "
@@ -119,7 +143,11 @@ def clothoid_loop(path: Path, params: dict, grid_step_m: float):
                         "segments")
     for i, length in zip(closers, lengths, strict=True):
         pieces[i].length_m = float(length)
+    return _sample(pieces, headings, grid_step_m)
 
+
+def _sample(pieces: list[_Piece], headings: list[float], grid_step_m: float):
+    """(length_m, x, y, psi) of the closed loop of ``pieces`` at uniform arc-length points."""
     starts = np.concatenate([[0.0], np.cumsum([p.length_m for p in pieces])])
     total = float(starts[-1])
     n = int(math.ceil(total / grid_step_m))

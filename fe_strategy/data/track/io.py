@@ -70,16 +70,30 @@ def _positive_width(path, fieldname: str, value) -> float:
     return float(value)
 
 
-def read_sidecar(path: Path) -> Sidecar:
-    """Read a circuit's sidecar TOML (see docs/tracks.md for the fields)."""
+def read_toml(path: Path) -> dict:
+    """The document of a TOML file; a file that cannot be read, is not UTF-8 or is not TOML is a UserError."""
     try:
         text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: not a text file (byte {exc.start} cannot be decoded as UTF-8; TOML files "
+                        "must be UTF-8)") from None
     except OSError as exc:
         raise UserError(f"{path}: cannot read the file ({exc.strerror})") from None
     try:
-        doc = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
+
+
+def sidecar_data_name(doc: dict) -> str | None:
+    """The data file a sidecar document names (its 'data' field), if it names one."""
+    value = doc.get("data")
+    return value.strip() if isinstance(value, str) and value.strip() else None
+
+
+def read_sidecar(path: Path) -> Sidecar:
+    """Read a circuit's sidecar TOML (see docs/tracks.md for the fields)."""
+    doc = read_toml(path)
 
     known = {"name", "title", "data", "source", "licence", "licence_file", "width", "generator", "analytic"}
     unknown = sorted(set(doc) - known)
