@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
+import subprocess
+import sys
+import threading
 import time
+from pathlib import Path
 
 import h5py
 import pytest
@@ -179,6 +184,86 @@ def test_ctrl_c_inside_ipopt_stops_the_run(fake_problem, write_study, tmp_path):
     assert "quali" not in stored and stored and set(stored.values()) == {"optimal"}
 
 
+# `fe-strategy solve` in a subprocess, with FakeLapProblem (from conftest) as the problem; from the second
+# solve on, the fake "runs in IPOPT" until a signal interrupts it, then returns what CasADi returns then.
+SLOW_FAKE_SOLVE = """
+import sys, time
+sys.path.insert(0, {tests!r})
+import conftest
+import fe_strategy.study.runner as runner
+
+class SlowFake(conftest.FakeLapProblem):
+    def solve(self, conditions, warm_start=None, cold_fallback=True):
+        if type(self).calls:
+            try:
+                time.sleep(300)
+            except KeyboardInterrupt:
+                type(self).fail_when = staticmethod(
+                    lambda c: ("failed", "the solve was interrupted", "User_Requested_Stop"))
+        return super().solve(conditions, warm_start, cold_fallback)
+
+runner.PROBLEM_FACTORY = SlowFake
+from fe_strategy.cli import main
+main()
+"""
+CLI_SOLVE = "from fe_strategy.cli import main; main()"
+
+
+def _terminate_after_first_case(code: str, args, cwd, timeout_s: float = 600.0):
+    """Run ``python -c code args...``; send SIGTERM (what a scheduler or CI sends at its time limit) once
+    stderr reports the first finished case.  Returns (exit code, stdout, stderr, whether it was sent)."""
+    proc = subprocess.Popen([sys.executable, "-c", code, *map(str, args)], cwd=cwd, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    watchdog = threading.Timer(timeout_s, proc.kill)  # a run that hangs fails the test rather than hanging it
+    watchdog.start()
+    sent, head = False, []
+    try:
+        for line in proc.stderr:
+            head.append(line)
+            if " optimal: lap " in line:  # the reporter's line for a finished case
+                proc.send_signal(signal.SIGTERM)
+                sent = True
+                break
+        out, err = proc.communicate()
+    finally:
+        watchdog.cancel()
+    return proc.returncode, out, "".join(head) + err, sent
+
+
+def _assert_stopped_cleanly(code, err, sent, out, n_cases):
+    assert sent, err
+    assert code == 130, (code, err)
+    lines = err.strip().splitlines()
+    assert lines[-1] == (f"interrupted: the cases finished so far are stored in {out}; run the same command "
+                         "again to resume"), err
+    assert "Traceback" not in err
+    stored = results.read_summaries(out)  # readable: every write is atomic
+    assert 1 <= len(stored) < n_cases and all(s.ok for s in stored), stored
+    return stored
+
+
+def test_sigterm_stops_a_solve_like_ctrl_c(write_study, tmp_path):
+    """SIGTERM during a solve inside IPOPT: the finished case is kept, the run says so and exits 130."""
+    study = write_study(SWEEP, name="term")
+    out = tmp_path / "term.h5"
+    code, _, err, sent = _terminate_after_first_case(
+        SLOW_FAKE_SOLVE.format(tests=str(Path(__file__).resolve().parent)), ["solve", study, "--out", out],
+        tmp_path)
+    stored = _assert_stopped_cleanly(code, err, sent, out, 5)
+    assert [s.case_id for s in stored] == ["race"]  # the interrupted second case is not stored as failed
+
+
+@pytest.mark.slow
+def test_sigterm_stops_a_real_solve_like_ctrl_c(write_study, tmp_path):
+    """The same with the real solver (test_circuit, 40 intervals): SIGTERM reaches IPOPT through CasADi."""
+    body = '[[cases]]\nid = "race"\n[[cases]]\nid = "e0.9"\nenergy_cap_kwh = 0.9\n' \
+           '[[cases]]\nid = "e0.8"\nenergy_cap_kwh = 0.8\n'
+    study = write_study(body, name="realterm", intervals=40)
+    out = tmp_path / "realterm.h5"
+    code, _, err, sent = _terminate_after_first_case(CLI_SOLVE, ["solve", study, "--out", out], tmp_path)
+    _assert_stopped_cleanly(code, err, sent, out, 3)
+
+
 def test_problem_is_built_once_per_track_car_mesh_phases(fake_problem, write_study, tmp_path):
     run_study(write_study(SWEEP, name="builds"), tmp_path / "b.h5")
     assert fake_problem.builds == 1 and len(fake_problem.calls) == 5
@@ -285,9 +370,8 @@ def test_process_backend_reports_a_dead_worker():
     from conftest import dying_chain, echo_chain
 
     backend = ProcessBackend(2)
-    t0 = time.perf_counter()
+    # (how long the report takes is measured by benchmarks/worker_loss.py, not asserted here)
     events = list(backend.run([["a1", "a2"], None, ["c1"]], lambda_free_chain(echo_chain, dying_chain)))
-    assert time.perf_counter() - t0 < 60
     by_job = {}
     for index, event in events:
         by_job.setdefault(index, []).append(event)
