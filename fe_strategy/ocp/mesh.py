@@ -16,7 +16,7 @@ from fe_strategy.ocp.collocation import NodeGrid
 
 @dataclass(frozen=True)
 class Mesh:
-    # Marrakesh, Gen2, 1.6 kWh: 100 intervals are within 0.01 % of 300 (benchmarks/lap.py, README).
+    # The benchmark's accuracy at a fraction of a uniform mesh's cost (decisions.md, "Default mesh").
     intervals: int = 120
     degree: int = 3
     # Share of the intervals spread uniformly; the rest follow |C| and |dC/ds|.

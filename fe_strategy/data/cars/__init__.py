@@ -360,7 +360,7 @@ def battery_table(car: Car) -> dict[str, np.ndarray]:
 
 # A lap started at 100 % SOC regenerates before it has discharged: SOC briefly exceeds 1 by a few
 # hundredths of a percent.  The curves continue linearly to this SOC so that the interpolants stay
-# smooth and tame there (a bound at SOC = 1 stalled IPOPT in every energy-capped lap from full charge).
+# smooth and tame there (decisions.md, "SOC headroom").
 SOC_HEADROOM = 0.05
 
 

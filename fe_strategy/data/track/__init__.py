@@ -45,7 +45,7 @@ OPEN_GAP_MAX_FRACTION = 0.05
 # Raw segments this close along the path may tangle through noise without being a crossing, m.
 RAW_CROSSING_MIN_SEPARATION_M = 30.0
 
-# Built tracks by (files, modification times, width): a build takes ~0.5 s and the optimal-control
+# Built tracks by (files, modification times, width): a build is not free and the optimal-control
 # code asks for the same circuit many times.  Treat a Track as read-only.
 _CACHE: dict[tuple, Track] = {}
 
