@@ -164,3 +164,21 @@ def test_old_surrogate_format_asks_for_a_refit(tmp_path):
         g.attrs["models_json"] = "{}"
     with pytest.raises(UserError, match="format version 1.*surrogate build"):
         read_surrogate(path)
+
+
+def test_the_surrogates_lap_time_fit_never_rises_with_energy():
+    # Laps against the energy allowed, with a local optimum's bump at the top: the constrained fit does not
+    # rise anywhere on its domain; on laps without the bump it is the free least-squares fit.
+    e = np.linspace(1.0, 2.1, 12)
+    laps = 74.0 + 6.0 * (2.1 - e) ** 2
+    bumped = laps.copy()
+    bumped[-1] += 0.2
+    fine = np.linspace(1.0, 2.1, 4001)
+    free = TensorPoly.fit("race.lap_time_s", ("energy_kwh",), e[:, None], bumped, (5,))
+    fitted = TensorPoly.fit("race.lap_time_s", ("energy_kwh",), e[:, None], bumped, (5,), non_increasing=True)
+    assert np.max(np.diff(free(fine))) > 0 and np.max(np.diff(fitted(fine))) <= 1e-9
+    assert fitted.free_rmse == pytest.approx(free.rmse) and free.rmse < fitted.rmse < 0.2
+    plain = TensorPoly.fit("race.lap_time_s", ("energy_kwh",), e[:, None], laps, (5,), non_increasing=True)
+    same = TensorPoly.fit("race.lap_time_s", ("energy_kwh",), e[:, None], laps, (5,))
+    np.testing.assert_array_equal(plain.coef, same.coef)
+    assert np.isnan(plain.free_rmse)

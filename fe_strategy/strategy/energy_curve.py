@@ -16,19 +16,17 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import brentq, minimize
+from scipy.optimize import brentq
 
 from fe_strategy.errors import UserError
 from fe_strategy.ocp.conditions import BINDING_TOL_REL, CONDITION_INFO
+from fe_strategy.strategy.monotone_fit import FLAT_SLOPE, MONOTONE_SAMPLES, least_squares_non_increasing
 
 #: HDF5 group of a results file that holds the energy curve.
 FIT_GROUP = "fits/energy"
 
 #: Energies this close to a domain end count as on it: sums like 34 * (51 / 34) round off.
 EDGE_TOL_KWH = 1e-9
-
-#: The constrained fit keeps t'(E) <= 0 at this many evenly spaced energies of its domain.
-MONOTONE_SAMPLES = 201
 
 #: A cap is binding unless the car used clearly less than it (the one declaration: ocp.conditions).
 DEFAULT_BINDING_TOL_KWH = CONDITION_INFO["energy_cap_kwh"].binding_tol
@@ -338,7 +336,7 @@ def fit_energy_curve(
     domain = (float(np.min(cap[binding])), float(np.max(cap[binding])))
     coefficients = _least_squares(x, y, degree)
     free_rmse = None
-    if monotone and np.max(_slope_on(coefficients, domain)) > 0.0:
+    if monotone and np.max(_slope_on(coefficients, domain)) > FLAT_SLOPE:
         free_rmse = float(np.sqrt(np.mean((y - np.polyval(coefficients, x)) ** 2)))
         coefficients = _least_squares_non_increasing(x, y, degree, domain, source)
     residual = np.full(cap.shape, np.nan)
@@ -378,28 +376,15 @@ def _slope_on(coefficients: np.ndarray, domain: tuple[float, float]) -> np.ndarr
 
 def _least_squares_non_increasing(x: np.ndarray, y: np.ndarray, degree: int, domain: tuple[float, float],
                                   source: str) -> np.ndarray:
-    """Least squares with t'(E) <= 0 at MONOTONE_SAMPLES energies of the domain (a small QP, by SLSQP),
-    highest power first.  The basis is powers of u = (E - mid) / half, u in [-1, 1], for conditioning."""
+    """Least squares with t'(E) <= 0 at MONOTONE_SAMPLES energies of the domain, highest power first.
+    The basis is powers of u = (E - mid) / half, u in [-1, 1], for conditioning."""
     mid, half = 0.5 * (domain[0] + domain[1]), 0.5 * (domain[1] - domain[0])
     vander = np.vander((x - mid) / half, degree + 1, increasing=True)
     grid = np.linspace(-1.0, 1.0, MONOTONE_SAMPLES)
     slope = np.zeros((grid.size, degree + 1))
     for k in range(1, degree + 1):
         slope[:, k] = k * grid ** (k - 1)
-    scale = max(float(np.std(y)), 1e-3)
-    target = (y - np.mean(y)) / scale
-
-    def cost(c):
-        r = vander @ c - target
-        return 0.5 * float(r @ r), vander.T @ r
-
-    start = np.zeros(degree + 1)     # a constant: feasible
-    res = minimize(cost, start, jac=True, method="SLSQP",
-                   constraints=[{"type": "ineq", "fun": lambda c: -slope @ c, "jac": lambda c: -slope}],
-                   options={"maxiter": 1000, "ftol": 1e-15})
-    if not res.success or np.max(slope @ res.x) > 1e-9:
-        raise UserError(f"{source}: the monotone energy-curve fit did not converge ({res.message})")
-    in_u = np.polynomial.Polynomial(res.x * scale + np.eye(degree + 1)[0] * np.mean(y))
+    in_u = np.polynomial.Polynomial(least_squares_non_increasing(vander, y, slope, source))
     in_e = in_u(np.polynomial.Polynomial([-mid / half, 1.0 / half])).coef
     coefficients = np.zeros(degree + 1)
     coefficients[degree + 1 - in_e.size :] = in_e[::-1]

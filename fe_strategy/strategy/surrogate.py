@@ -155,7 +155,8 @@ def fit_mode(name: str, energy_kwh, lap_time_s, net_kwh, soc0, t0, delta_t, delt
     # At least one residual degree of freedom in the energy, so the fitting error means something.
     deg_e = max(1, min(degree_energy, e.size - 2))
     models = {
-        "lap_time_s": TensorPoly.fit(f"{name}.lap_time_s", ("energy_kwh",), e[:, None], lap_time_s, (deg_e,)),
+        "lap_time_s": TensorPoly.fit(f"{name}.lap_time_s", ("energy_kwh",), e[:, None], lap_time_s, (deg_e,),
+                                     non_increasing=True),
         "energy_kwh": TensorPoly.fit(f"{name}.energy_kwh", ("energy_kwh",), e[:, None], net_kwh, (1,)),
     }
     if battery is not None:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fe_strategy.errors import UserError
+from fe_strategy.strategy.monotone_fit import FLAT_SLOPE, MONOTONE_SAMPLES, least_squares_non_increasing
 
 __all__ = ["DOMAIN_TOL", "INPUT_UNITS", "OUTPUT_UNITS", "FeatureCurves", "PhysicsFit", "SurrogateDomainError",
            "TensorPoly", "heat_features", "model_from_dict", "pack_curve_table", "soc_features"]
@@ -78,10 +79,16 @@ class TensorPoly(_BoxDomain):
     rmse: float = math.nan
     max_error: float = math.nan
     n_points: int = 0
+    #: The unconstrained fit's rmse when the fit is constrained non-increasing instead (NaN otherwise).
+    free_rmse: float = math.nan
 
     @classmethod
-    def fit(cls, name: str, inputs: tuple[str, ...], x: np.ndarray, y: np.ndarray, degrees: tuple[int, ...]):
-        """Least-squares fit of y (n,) on points x (n, d); degrees are lowered to the distinct values per input."""
+    def fit(cls, name: str, inputs: tuple[str, ...], x: np.ndarray, y: np.ndarray, degrees: tuple[int, ...],
+            non_increasing: bool = False):
+        """Least-squares fit of y (n,) on points x (n, d); degrees are lowered to the distinct values per input.
+        ``non_increasing`` (one input): where the fit rises somewhere on its domain, the least-squares fit
+        with a non-positive slope at MONOTONE_SAMPLES points of the domain instead (a lap time against the
+        energy allowed: ``fe_strategy.strategy.monotone_fit``)."""
         x = np.atleast_2d(np.asarray(x, dtype=float))
         y = np.asarray(y, dtype=float)
         lo, hi = x.min(axis=0), x.max(axis=0)
@@ -89,12 +96,27 @@ class TensorPoly(_BoxDomain):
         poly = cls(name, tuple(inputs), degrees, tuple(map(float, lo)), tuple(map(float, hi)), np.zeros(1))
         basis = poly._basis(x)
         coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
+        if non_increasing:
+            if len(inputs) != 1:
+                raise ValueError("a non-increasing fit has one input")
+            slope = poly._slope_basis(MONOTONE_SAMPLES)
+            if np.max(slope @ coef) > FLAT_SLOPE:
+                poly.free_rmse = float(np.sqrt(np.mean((basis @ coef - y) ** 2)))
+                coef = least_squares_non_increasing(basis, y, slope, name)
         poly.coef = coef
         residual = basis @ coef - y
         poly.rmse = float(np.sqrt(np.mean(residual**2)))
         poly.max_error = float(np.max(np.abs(residual)))
         poly.n_points = int(y.size)
         return poly
+
+    def _slope_basis(self, n: int) -> np.ndarray:
+        """d/dz of each Legendre basis function at n evenly spaced points of [-1, 1] (one input)."""
+        from numpy.polynomial import legendre
+
+        grid = np.linspace(-1.0, 1.0, n)
+        unit = np.eye(self.degrees[0] + 1)
+        return np.column_stack([legendre.legval(grid, legendre.legder(unit[k])) for k in range(unit.shape[0])])
 
     def _basis(self, x: np.ndarray) -> np.ndarray:
         """The tensor-product Legendre basis at points x (n, d): (n, number of coefficients)."""
@@ -131,14 +153,15 @@ class TensorPoly(_BoxDomain):
     def to_dict(self) -> dict:
         return {"name": self.name, "inputs": list(self.inputs), "degrees": list(self.degrees), "lo": list(self.lo),
                 "hi": list(self.hi), "coef": [float(c) for c in self.coef], "rmse": self.rmse,
-                "max_error": self.max_error, "n_points": self.n_points,
+                "max_error": self.max_error, "n_points": self.n_points, "free_rmse": self.free_rmse,
                 "units": {"output": OUTPUT_UNITS.get(self.name.split(".")[-1], ""),
                           "inputs": [INPUT_UNITS.get(i, "") for i in self.inputs]}}
 
     @classmethod
     def from_dict(cls, d: dict) -> TensorPoly:
         return cls(d["name"], tuple(d["inputs"]), tuple(d["degrees"]), tuple(d["lo"]), tuple(d["hi"]),
-                   np.asarray(d["coef"], dtype=float), float(d["rmse"]), float(d["max_error"]), int(d["n_points"]))
+                   np.asarray(d["coef"], dtype=float), float(d["rmse"]), float(d["max_error"]), int(d["n_points"]),
+                   float(d.get("free_rmse", math.nan)))
 
 
 # ----------------------------------------------------------------------------------------------------------
