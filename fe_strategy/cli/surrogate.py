@@ -63,6 +63,9 @@ def surrogate_build(
         for name, fit in fits.items():
             dom = ", ".join(f"{lo:.4g}-{hi:.4g}" for lo, hi in zip(fit.lo, fit.hi, strict=True))
             kind = "physics" if hasattr(fit, "loo_max_error") else "polynomial"
+            free = getattr(fit, "free_rmse", float("nan"))
+            if free == free:   # constrained: the free fit rose with energy
+                kind = f"polynomial, non-increasing (free fit rms {free:.3g})"
             table.add_row(mode, name, OUTPUT_UNITS.get(name.split(".")[-1], ""), kind, ", ".join(fit.inputs), dom,
                           _fmt(fit.rmse, ".3g"), _fmt(fit.max_error, ".3g"),
                           _fmt(getattr(fit, "loo_max_error", None), ".3g"), str(fit.n_points))
