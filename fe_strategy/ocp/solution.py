@@ -73,6 +73,12 @@ class SolveStage:
         return out
 
 
+def start_spread_s(starts: list[dict]) -> float | None:
+    """The slowest minus the fastest converged cold start's lap, s (None with fewer than two)."""
+    laps = [st["lap_time_s"] for st in starts if st.get("lap_time_s") is not None]
+    return max(laps) - min(laps) if len(laps) >= 2 else None
+
+
 @dataclass
 class SolveStats:
     status: str                      # optimal / acceptable / infeasible / failed
@@ -97,9 +103,7 @@ class SolveStats:
 
     @property
     def start_spread_s(self) -> float | None:
-        """The slowest minus the fastest converged cold start's lap (None with fewer than two)."""
-        laps = [st["lap_time_s"] for st in self.starts if st.get("lap_time_s") is not None]
-        return max(laps) - min(laps) if len(laps) >= 2 else None
+        return start_spread_s(self.starts)
 
     @property
     def warm_started(self) -> bool:

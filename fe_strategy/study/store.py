@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from fe_strategy.errors import UserError
-from fe_strategy.ocp.solution import CHANNELS, RENAMED_CHANNELS, LapSolution, SolveStats
+from fe_strategy.ocp.solution import CHANNELS, RENAMED_CHANNELS, LapSolution, SolveStats, start_spread_s
 from fe_strategy.version import __version__
 
 #: Value of the root attribute ``format``: how ``show``/``plot`` recognise one of our files.
@@ -184,9 +184,7 @@ class CaseSummary:
 
     @property
     def start_spread_s(self) -> float | None:
-        """Slowest minus fastest converged cold start (None with fewer than two)."""
-        laps = [st["lap_time_s"] for st in self.starts if st.get("lap_time_s") is not None]
-        return max(laps) - min(laps) if len(laps) >= 2 else None
+        return start_spread_s(self.starts)
 
     @property
     def ok(self) -> bool:
