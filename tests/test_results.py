@@ -253,3 +253,18 @@ def test_export_csv_has_every_channel_with_units(cli, fake_problem, write_study,
     np.testing.assert_allclose([float(r[u_col]) for r in body], sol.channels["u"], rtol=1e-9)
     t_col = header.index("t [s]")
     assert float(body[-1][t_col]) == pytest.approx(sol.lap_time_s, rel=1e-9)
+
+
+def test_a_results_file_gets_the_mode_of_a_plain_new_file(tmp_path):
+    # The atomic write goes through a temporary file, which mkstemp makes owner-only; the results file must
+    # not stay so (a team shares results folders).
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        with results.atomic_update(tmp_path / "m.h5", "m"):
+            pass
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "m.h5").stat().st_mode) == 0o644

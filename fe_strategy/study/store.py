@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import os
+import stat
 import tempfile
 import time
 from collections.abc import Iterable
@@ -387,6 +388,12 @@ def _new_file_attrs(f, study_name: str | None) -> None:
         f.attrs["study_name"] = study_name
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextmanager
 def atomic_update(path: str | Path, study_name: str | None = None):
     """Yield a writable h5py.File holding a copy of ``path``'s contents; on success it replaces ``path``.
@@ -408,6 +415,9 @@ def atomic_update(path: str | Path, study_name: str | None = None):
     os.close(fd)
     tmp = Path(tmp_name)
     try:
+        # mkstemp makes the file owner-only; a results file gets the mode a plain new file would (or keeps
+        # the existing file's).
+        os.chmod(tmp, stat.S_IMODE(path.stat().st_mode) if exists else 0o666 & ~_umask())
         with h5py.File(tmp, "w") as dst:
             if exists:
                 with h5py.File(path, "r") as src:
