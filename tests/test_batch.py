@@ -16,6 +16,7 @@ import pytest
 from conftest import FakeLapProblem
 
 from fe_strategy.errors import UserError
+from fe_strategy.report.comparison import FLAG_PCT
 from fe_strategy.report.reproduce import run_paper_batch
 from fe_strategy.study import store as results
 from fe_strategy.study.batch import energy_grid_ids, find_studies, load_batch, run_batch
@@ -83,6 +84,14 @@ def _row(report: str, label: str) -> str:
     return lines[0]
 
 
+def _finding(report: str, figure: str, contains: str = "") -> tuple[str, str]:
+    """(what ours shows, verdict) of the one finding row of ``figure`` (whose text has ``contains``)."""
+    lines = [ln for ln in report.splitlines() if ln.startswith(f"| {figure} |") and contains in ln]
+    assert len(lines) == 1, (figure, lines)
+    cells = [c.strip() for c in lines[0].strip().strip("|").split(" | ")]
+    return cells[-2], cells[-1].strip("*")
+
+
 # ---------------------------------------------------------------------------------------------------
 
 
@@ -131,14 +140,45 @@ def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_p
     assert "**FAILED**" not in report and "not drawn" not in report  # (n/a: the fake laps never take 88 s)
     assert "Calibrated parameters" in report and "cooling.cooling_scale" in report
     assert "assumed" in report
-    # Ours beside the paper's, with the difference.
+    # Ours beside the paper's: our stored lap, and the difference in per cent of the paper's, in bold above
+    # the report's flag threshold.
     row = _row(report, "Ref 1 (200 kW): lap time [s]")
     paper, ours, diff = [c.strip() for c in row.split("|")[2:5]]
-    assert paper == "80.48" and float(ours) > 0 and diff.strip("*").endswith("%")
+    refs = out / f"sec4.1_references_k{K}.h5"
+    laps = {x.case_id: x.lap_time_s for x in results.read_summaries(refs)}
+    pct = (laps["ref1"] - 80.48) / 80.48 * 100
+    assert paper == "80.48" and ours == f"{laps['ref1']:.2f}"
+    assert diff == (f"**{pct:+.1f} %**" if abs(pct) > FLAG_PCT else f"{pct:+.1f} %")
     assert _row(report, "race plan, printed Gen3 curve: lap time without a stop [s]").split("|")[3].strip() == "79.62"
-    # Findings are measured: a verdict per figure of the paper.
+    # Findings are measured: a verdict per figure of the paper ...
     for fig in ("fig. 5c", "fig. 8b", "fig. 12", "fig. 13", "fig. 17", "fig. 22", "fig. 23"):
         assert re.search(rf"^\| {re.escape(fig)} \|.*\| (yes|\*\*no\*\*|partly) \|$", report, re.M), fig
+    # ... which follows the finding's criterion applied to the stored results (recomputed here).
+    ours, verdict = _finding(report, "fig. 5c")
+    gain, share = (float(x) for x in re.search(r"Ref 2 gains (-?[\d.]+) s, (-?[\d.]+) % of it", ours).groups())
+    assert gain == pytest.approx(laps["ref1"] - laps["ref2"], abs=0.006)
+    assert verdict == ("yes" if share > 50 else "no")
+    socs = out / f"sec4.3.1_soc_cases_k{K}.h5"
+    peaks = []
+    ours, verdict = _finding(report, "fig. 13")
+    for cid, pct_soc in (("soc1_tb25", 100), ("soc0.5_tb25", 50), ("soc0.1_tb25", 10)):
+        current = results.load_solution(socs, cid).channels["current"]
+        peaks.append((current.max(), current.min()))
+        assert f"SOC {pct_soc} %: {current.max():.0f} / {current.min():.0f} A" in ours
+    larger = all(hi1 < hi2 and lo1 > lo2 for (hi1, lo1), (hi2, lo2) in zip(peaks, peaks[1:], strict=False))
+    assert verdict == ("yes" if larger else "no")
+    gens = out / f"sec4.4_gen2_gen3_k{K}.h5"
+    g2, g3 = (results.load_solution(gens, cid) for cid in ("table7_gen2", "table7_gen3"))
+    more = (g3.regen_kwh / g2.regen_kwh - 1) * 100
+    ours, verdict = _finding(report, "fig. 22", "regen ")
+    assert f"{more:+.0f} %" in ours
+    assert verdict == ("yes" if more >= 25 and g3.front_regen_kwh > 0.1 * g3.regen_kwh
+                       and g2.front_regen_kwh < 1e-3 else "no")
+    ours, verdict = _finding(report, "fig. 23")
+    assert f"delta-T {g2.delta_t_k:.3f} -> {g3.delta_t_k:.3f} K" in ours
+    hotter_from_propelling = g3.delta_t_k > g2.delta_t_k and \
+        g3.heat_propel_kj - g2.heat_propel_kj > g3.heat_regen_kj - g2.heat_regen_kj
+    assert verdict == ("yes" if hotter_from_propelling else "no")
     # The fits are stored in the sweeps' files, the figures written.
     for name in ("sec4.2_energy_sweep", "sec4.4_gen2_gen3"):
         with h5py.File(out / f"{name}_k{K}.h5") as f:

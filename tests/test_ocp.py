@@ -69,12 +69,16 @@ def _ok(sol):
     assert sol.stats.ok, f"{sol.stats.status}: {sol.stats.ipopt_status} ({sol.stats.message})"
 
 
-def test_cold_start_converges_and_reports_statistics(laps):
+def test_cold_start_converges_and_reports_statistics(problem, laps):
     free = laps["cold"]
     _ok(free)
     st = free.stats
     assert st.iterations > 0 and st.n_variables > 1000 and st.n_constraints > 1000
-    assert [s.stage for s in st.stages] == ["quasi_static", "full"]
+    # Every cold start runs the homotopy, quasi-static wheels then the full car (decisions.md, "Multi-start
+    # cold solves").
+    starts = problem.options.cold_starts
+    assert [s.stage for s in st.stages] == ["quasi_static", "full"] * len(starts)
+    assert [s.start for s in st.stages] == [line for line in starts for _ in ("quasi_static", "full")]
     assert st.time_in_functions_s > 0 and st.time_in_solver_s > 0
     # A 1.47 km circuit with 200 kW: a lap of tens of seconds at a sensible mean speed.
     mean_speed = free["s"][-1] / free.lap_time_s
@@ -140,22 +144,22 @@ def test_integrals_close(problem, laps, name):
     """The lap time, energy and temperature rise against integrals that use neither the collocation
     quadrature nor the state they check.  Each tolerance is a few times the largest agreement measured over
     these laps and below what the trapezoid rule on the same nodes gives instead of the Radau weights (0.3 %
-    on t_f, 3e-5 to 6e-4 on the energy balance, 2e-3 to 1e-2 on the temperature rise)."""
+    to 0.45 % on t_f, 1.5e-4 to 1.5e-3 on the energy balance, 4e-4 to 2e-2 on the temperature rise)."""
     sol = laps[name]
     _ok(sol)
     c = sol.channels
     car = problem.car
     # Lap time t_f = integral of S_f ds (eq. 4-5) is the time along the car's path at its speed (agrees to
-    # 2.4e-4).
+    # 3.6e-4).
     assert sol.lap_time_s == pytest.approx(lap_time_along_the_path(problem.track, c), rel=1e-3)
     # The pack's energy balance: the open-circuit energy released (from the SOC states and U_oc(SOC)) is the
-    # net RESS energy (the energy state) plus the Joule heat I^2 R (agrees to 3.3e-6).
+    # net RESS energy (the energy state) plus the Joule heat I^2 R (agrees to 4.5e-6).
     released_j = chemical_energy_j(car, c)
     joule_j = sol.integrate_t(c["q_irr"])
-    assert c["energy_j"][-1] + joule_j == pytest.approx(released_j, rel=1e-5)
+    assert c["energy_j"][-1] + joule_j == pytest.approx(released_j, rel=3e-5)
     # The heat balance (eq. 43): the temperature rise is the Joule heat (from the energy balance), the
     # reversible heat (along the SOC path) less the cooling (smooth: a spline in time) over the thermal mass
-    # (agrees to 3.5e-5).
+    # (agrees to 5e-5).
     cooling_j = CubicSpline(c["t"], c["q_cool"]).integrate(0.0, c["t"][-1])
     heat_j = (released_j - c["energy_j"][-1]) + reversible_heat_j(car, c) - cooling_j
     assert sol.delta_t_k == pytest.approx(heat_j / thermal_mass_jk(car), rel=2e-4)
@@ -246,13 +250,27 @@ def test_collocated_trajectory_against_an_independent_implicit_integration(probl
     assert len(turning) > grid.n_intervals // 2
     checks = integrate_intervals(problem, sol, turning)
     assert all(c["success"] for c in checks)
-    # The energy state integrates stable, slowly varying power: the median interval closes to 0.005
-    # scaled (25 kJ); a few intervals at the grip limit drift further.
-    assert np.median([c["errors"]["energy"] for c in checks]) < 5e-3
+
+    def worst(states):
+        """Per interval, the largest end-state error among ``states`` (scaled units of ocp.variables)."""
+        return np.array([max(c["errors"][n] for n in states) for c in checks])
+
+    # Each bound is about 3 times what the collocated lap measures here, and fails when the re-integration
+    # uses a car with one parameter changed (measured on this lap, the same intervals).
+    # Longitudinal speed (scale 50 m/s): median 0.015 m/s, three intervals in four 0.13 m/s.  Mass +5 % gives
+    # 0.13 / 0.32 m/s, drag +20 % 0.19 / 0.56 m/s, the front axle 9 cm further from the centre of gravity
+    # 0.07 / 0.29 m/s.
+    u = worst(["u"])
+    assert np.median(u) < 1e-3 and np.percentile(u, 75) < 5e-3
+    # The battery states integrate slowly varying heat and power: the median interval closes to 2.8e-5
+    # (28 microkelvin, 140 J, 1.4e-6 of SOC).  A 5 % lower powertrain efficiency gives 1.3e-3, a 20 % larger
+    # battery thermal mass 1.6e-3.
+    assert np.median(worst(["dt_batt", "dsoc", "energy"])) < 2e-4
     # The lateral states of a car driven at the limit are sensitive (an open-loop re-integration drifts),
-    # and this analytic circuit's curvature jumps inside intervals at 40 intervals: the median interval
-    # still closes to 0.1 scaled units (0.5 m of offset, 5 m/s of speed).
-    assert np.median([c["max_error_scaled"] for c in checks]) < 0.1
+    # and this analytic circuit's curvature jumps inside intervals at 40 intervals: their median interval
+    # closes to 0.067 scaled (0.13 m/s of lateral speed, 0.34 m of offset), a bound that only a grosser error
+    # fails (the front axle 9 cm further out: 0.16).
+    assert np.median(worst(["n", "xi", "v", "yaw_rate"])) < 0.1
 
 
 def test_impossible_energy_cap_is_reported_infeasible_without_a_result(problem):

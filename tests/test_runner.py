@@ -255,7 +255,8 @@ def test_sigterm_stops_a_solve_like_ctrl_c(write_study, tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_stops_a_real_solve_like_ctrl_c(write_study, tmp_path):
-    """The same with the real solver (test_circuit, 40 intervals): SIGTERM reaches IPOPT through CasADi."""
+    """The same with the real solver (test_circuit, 40 intervals): the signal arrives while IPOPT solves the
+    second case."""
     body = '[[cases]]\nid = "race"\n[[cases]]\nid = "e0.9"\nenergy_cap_kwh = 0.9\n' \
            '[[cases]]\nid = "e0.8"\nenergy_cap_kwh = 0.8\n'
     study = write_study(body, name="realterm", intervals=40)

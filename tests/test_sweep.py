@@ -92,7 +92,8 @@ def test_serial_local_parallel_and_dask_agree(fake_problem, write_study, tmp_pat
     """Lap times that depend on the warm-start chain (as the real OCP's local optima do) still come out the
     same serially, with two local workers and on a two-worker Dask cluster: the chains are fixed by the
     sweep, not by the workers."""
-    distributed = pytest.importorskip("distributed")
+    import distributed  # the cluster extra, which `make test` installs: without it this fails, it does not skip
+
     monkeypatch.setenv("FE_FAKE_LOCAL_OPTIMA", "1")
     study = write_study(BASE, name="par")
     caps = [*BINDING_CAPS, FREE_CAP]
@@ -105,7 +106,15 @@ def test_serial_local_parallel_and_dask_agree(fake_problem, write_study, tmp_pat
     ref = _laps(serial.path)
     # Seven points, chains of at most five: two chains, two cold starts, in every run.
     assert sum(not s.warm_start_from for s in serial.summaries.values()) == 2
-    assert len(set(ref.values())) == len(ref)  # the path dependence shows: no two laps alike
+    # The path dependence is there, so agreeing means solving the same chains: each point solved cold on its
+    # own gives the two cold-started points' laps and another (slower) lap for the five warm-started ones.
+    alone = _laps(run_study(build_sweep(study, "energy", values=caps).study, tmp_path / "alone.h5", chain_cases=1,
+                            polish=False).path)
+    for cid, s in serial.summaries.items():
+        if s.warm_start_from:
+            assert ref[cid] > alone[cid] * (1 + 5e-4), cid
+        else:
+            assert ref[cid] == pytest.approx(alone[cid], rel=1e-12), cid
     for run in (local, dask):
         assert _laps(run.path) == ref
         assert {k: s.warm_start_from for k, s in run.summaries.items()} == \

@@ -202,7 +202,42 @@ def test_steady_cornering_is_a_stable_equilibrium(name, speed):
 
 
 def test_performance_figures():
-    perf = simulate.performance(load_car("gen2"))
-    assert {"accel_0_100_s", "top_speed_kmh", "max_lateral_g"} <= set(perf)
-    assert perf["max_lateral_g"] == max(perf["lateral_g_by_speed"].values())
-    assert all(np.isfinite(v) for v in perf["lateral_g_by_speed"].values())
+    """`car info`'s figures for Gen2 at qualifying power, each against bounds from the car's parameters."""
+    car = load_car("gen2")
+    perf = simulate.performance(car)
+    b, a, w, dl, tyre = car.body, car.aero, car.wheels, car.driveline, car.tyre_rear
+    m, g, r = b.mass_kg, b.gravity_ms2, w.wheel_radius_m
+    wheelbase = b.cg_to_front_axle_m + b.cg_to_rear_axle_m
+    power_w = perf["power_kw"] * 1e3 * dl.powertrain_efficiency
+    q_drag = 0.5 * a.air_density_kgm3 * a.drag_coefficient * a.frontal_area_m2
+    q_lift = 0.5 * a.air_density_kgm3 * a.lift_coefficient * a.frontal_area_m2
+    assert perf["power_kw"] == car.power.qualifying_kw
+    # Top speed: where the power is all spent on drag and rolling resistance (with downforce), or where the
+    # motor reaches its speed limit if that comes first; the driven wheels' slip (about 1 %) and the tyre
+    # and differential losses keep it a little below.
+    v_power = brentq(lambda v: (q_drag * v * v + a.rolling_resistance_coeff * (m * g + q_lift * v * v)) * v
+                     - power_w, 1.0, 200.0)
+    v_motor = dl.motor_rear_max_speed_rpm * 2 * math.pi / 60 / dl.gear_ratio_rear * r
+    v_top = perf["top_speed_kmh"] / KMH
+    assert 0.97 * min(v_power, v_motor) < v_top <= min(v_power, v_motor)
+    # 0-100 km/h (rear drive): no quicker than the motor torque, the tyre's best friction with all the
+    # longitudinal load transfer onto the rear axle, or the power allow (accelerating the car's mass only);
+    # no slower than the static rear load at the tyre's lowest peak friction, the motor torque or the
+    # power at 100 km/h allow, less drag and rolling resistance at 100 km/h, with the wheels' inertia.
+    v100 = 100.0 / KMH
+    a_best = min(dl.motor_rear_max_torque_nm * dl.gear_ratio_rear / r / m,
+                 tyre.mu_x_max1 * g * b.cg_to_front_axle_m / (wheelbase - tyre.mu_x_max1 * b.cg_height_m))
+    t_best = max(v100 / a_best, 0.5 * m * v100**2 / power_w)
+    m_eff = m + 2 * (w.wheel_inertia_front_kgm2 + w.wheel_inertia_rear_kgm2) / r**2
+    a_worst = min(tyre.mu_x_max2 * m * g * b.cg_to_front_axle_m / wheelbase,
+                  dl.motor_rear_max_torque_nm * dl.gear_ratio_rear / r, power_w / v100) / m_eff \
+        - (q_drag * v100**2 + a.rolling_resistance_coeff * m * g) / m_eff
+    assert t_best < perf["accel_0_100_s"] < v100 / a_worst
+    # Lateral: grip grows with speed (downforce, eq. 41), below the friction of the unloaded tyres.
+    by_speed = {float(k): v for k, v in perf["lateral_g_by_speed"].items()}
+    assert sorted(by_speed) == [20.0, 30.0, 40.0, 50.0]
+    g_list = [by_speed[s] for s in sorted(by_speed)]
+    assert all(x < y for x, y in zip(g_list, g_list[1:], strict=False))
+    for speed, lateral in by_speed.items():
+        assert 0.8 * _grip_bound_g(car, speed) < lateral < _grip_bound_g(car, speed), speed
+    assert perf["max_lateral_g"] == by_speed[50.0]

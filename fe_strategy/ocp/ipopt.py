@@ -12,6 +12,21 @@ USER_STOP = "User_Requested_Stop"
 OK_STATUSES = ("optimal", "acceptable")
 
 
+class _StopRequest:
+    """Set by whoever handles Ctrl-C or SIGTERM (the study runner): every IPOPT run that ends while it is
+    set counts as interrupted, whatever status CasADi reports (an interrupt inside IPOPT often comes back
+    as NonIpopt_Exception_Thrown), so a solve stops at once instead of falling back to its next stage."""
+
+    requested = False
+
+
+STOP = _StopRequest()
+
+
+def request_stop(requested: bool = True) -> None:
+    STOP.requested = requested
+
+
 @dataclass
 class SolverOptions:
     """IPOPT settings of a LapProblem (one object for all its NLPs)."""

@@ -17,7 +17,7 @@ from fe_strategy.model.tyre import peak_normalised_slip
 from fe_strategy.ocp import codegen, variables
 from fe_strategy.ocp.conditions import PARAMETERS, LapConditions
 from fe_strategy.ocp.dynamics import POWER_SCALE_W, NodeFunctions, build_node_functions
-from fe_strategy.ocp.ipopt import SolverOptions, base_options
+from fe_strategy.ocp.ipopt import STOP, USER_STOP, SolverOptions, base_options
 from fe_strategy.ocp.solution import SolveStage
 
 # Regulariser weight epsilon of eq. 53 on the scaled input rates, per metre of lap
@@ -186,7 +186,8 @@ class Transcription:
         st = self.solver.stats()
         f_time = sum(float(st.get(k, 0.0) or 0.0) for k in
                      ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g", "t_wall_nlp_hess_l"))
-        record = SolveStage(stage=stage, ipopt_status=st.get("return_status", "unknown"),
+        status = USER_STOP if STOP.requested else st.get("return_status", "unknown")
+        record = SolveStage(stage=stage, ipopt_status=status,
                             iterations=int(st.get("iter_count", 0)), wall_s=wall, functions_s=f_time,
                             solver_s=max(wall - f_time, 0.0), warm=warm, n_intervals=self.n_intervals)
         return (np.asarray(res["x"]).ravel(), record,

@@ -20,6 +20,7 @@ from typing import Any
 from fe_strategy.data.cars import Car
 from fe_strategy.data.track import Track
 from fe_strategy.ocp.conditions import LapConditions, Phase
+from fe_strategy.ocp.ipopt import request_stop
 from fe_strategy.ocp.mesh import Mesh
 from fe_strategy.ocp.problem import LapProblem
 from fe_strategy.ocp.solution import LapSolution
@@ -165,15 +166,18 @@ def watch_ctrl_c():
 
     def handler(signum, frame):
         _CTRL_C.hit = True
+        request_stop()          # the solve in progress stops at its current stage
         raise KeyboardInterrupt
 
     _CTRL_C.hit = False
+    request_stop(False)
     previous = {sig: signal.signal(sig, handler) for sig in ours}
     try:
         yield
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+        request_stop(False)
 
 
 def _one_line(exc: BaseException) -> str:
