@@ -43,3 +43,9 @@ clean:
 .PHONY: bench-sweep
 bench-sweep: $(STAMP)
 	$(BIN)/python benchmarks/sweep.py
+
+# Mutation check (issue 16): deliberate breakages of a scratch copy of the package, one at a time; each must
+# make a fast test fail (docs/testing.md, "Mutation check").  MUTANTS_ARGS=--full runs the whole fast suite.
+.PHONY: mutants
+mutants: $(STAMP)
+	$(BIN)/python tools/mutants.py $(MUTANTS_ARGS)
