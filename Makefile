@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # MUMPS on two cores runs far faster single-threaded (no OpenMP spin in system time).
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: test lint demo bench reproduce clean
+.PHONY: test test-fast lint demo bench reproduce clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,10 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
+# The fast tests alone (no real optimal-control solve): a minute or two.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
 demo: $(STAMP)
 	$(BIN)/fe-strategy track summary --plot-dir results/tracks
 	$(BIN)/fe-strategy solve studies/reference.toml
@@ -31,7 +35,7 @@ demo: $(STAMP)
 
 # The paper's sec. 4 in one run: every study of studies/paper/, then results/paper/report.md and figures/.
 reproduce: $(STAMP)
-	$(BIN)/fe-strategy batch studies/paper/
+	$(BIN)/fe-strategy batch studies/paper/ --workers 2
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/lap.py
