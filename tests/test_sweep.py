@@ -8,7 +8,9 @@ bind.
 from __future__ import annotations
 
 import json
+import os
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -20,6 +22,7 @@ from fe_strategy.study import store as results
 from fe_strategy.study.runner import run_study
 from fe_strategy.study.sweep import build_sweep, run_sweep, value_range
 
+SNAPSHOT = Path(__file__).resolve().parent / "snapshots" / "test_circuit_sweep.json"
 BINDING_CAPS = [0.38, 0.4, 0.42, 0.44, 0.46, 0.48]
 FREE_CAP = 0.8
 CAPS = ",".join(f"{c:g}" for c in [*BINDING_CAPS, FREE_CAP])
@@ -282,3 +285,12 @@ def test_real_sweep_on_the_test_circuit_gives_a_falling_curve(cli, write_study, 
     assert curve.domain_kwh == (0.8, 1.0) and curve.is_decreasing()
     assert np.all(np.diff(curve.lap_time_s(np.linspace(0.8, 1.0, 21))) < 0)
     print(f"real sweep: {elapsed:.1f} s wall; laps {[round(x, 3) for x in laps]}; {curve.format()}")
+    # A restructure moves no result: the sweep agrees with its snapshot to 1e-6 (a change that is meant to
+    # move results regenerates it with FE_UPDATE_SNAPSHOT=1 and says so in its commit).
+    got = {"lap_time_s": laps, "energy_kwh": [s[c].energy_kwh for c in ("e0.8", "e0.9", "e1")],
+           "delta_t_k": [s[c].delta_t_k for c in ("e0.8", "e0.9", "e1")], "fit": list(curve.coefficients)}
+    if os.environ.get("FE_UPDATE_SNAPSHOT"):
+        SNAPSHOT.write_text(json.dumps(got, indent=1) + "\n")
+    want = json.loads(SNAPSHOT.read_text())
+    for key, values in want.items():
+        np.testing.assert_allclose(got[key], values, rtol=1e-6, err_msg=key)

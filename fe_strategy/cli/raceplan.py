@@ -10,7 +10,8 @@ from rich.table import Table
 
 from fe_strategy.cli.app import app
 from fe_strategy.strategy.energy_curve import EnergyCurve
-from fe_strategy.strategy.stint_plan import StintPlan, plan_from_options
+from fe_strategy.strategy.stint_options import plan_from_options
+from fe_strategy.strategy.stint_plan import StintPlan
 
 # Numbers are taken as text and checked by the analysis module, so that a bad value gives the
 # project's one-line error rather than click's usage box.

@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from fe_strategy.errors import UserError
-from fe_strategy.strategy.energy_curve import EDGE_TOL_KWH, EnergyCurve, read_fit
+from fe_strategy.strategy.energy_curve import EDGE_TOL_KWH, EnergyCurve
 
 DEFAULT_DURATION_MIN = 45.0
 DEFAULT_PIT_ENERGY_KWH = 4.0
@@ -241,7 +240,7 @@ def _verify(plan: StintPlan, duration_s: float, energy_kwh: float) -> None:
 # -- validation -------------------------------------------------------------------------------------
 
 
-def _check_positive(value, option: str, unit: str, allow_zero: bool = False) -> float:
+def check_positive(value, option: str, unit: str, allow_zero: bool = False) -> float:
     try:
         value = float(value)
     except (TypeError, ValueError):
@@ -273,7 +272,7 @@ def _fastest_possible_lap_s(curve: EnergyCurve) -> float:
 
 
 def _check_duration(duration_min: float, curves: list[EnergyCurve]) -> float:
-    duration_min = _check_positive(duration_min, "--duration-min", "minutes")
+    duration_min = check_positive(duration_min, "--duration-min", "minutes")
     fastest = min(_fastest_possible_lap_s(c) for c in curves)
     if duration_min * 60.0 < fastest:
         raise UserError(
@@ -354,7 +353,7 @@ def plan_race(
     Maximise ``n`` subject to ``n E_p <= E_race`` and ``T < n t_lap(E_p) <= T + t_lap`` (window
     shifted by ``extra_laps``); ``E_p`` is chosen inside the curve's domain (or the unconstrained lap).
     """
-    energy_kwh = _check_positive(energy_kwh, "--energy-kwh", "kWh")
+    energy_kwh = check_positive(energy_kwh, "--energy-kwh", "kWh")
     extra_laps = _check_extra_laps(extra_laps)
     duration_min = _check_duration(duration_min, [curve])
     plan = _plan_no_stop(curve, energy_kwh, duration_min, extra_laps)
@@ -516,9 +515,9 @@ def plan_race_with_stop(
     ``n1 E_p1 <= E_race`` and ``T < n1 t_lap1 + n2 t_lap2 + t_pit <= T + t_lap2`` (window shifted by
     ``extra_laps``).  Stint 2 uses ``curve_after`` when given.
     """
-    energy_kwh = _check_positive(energy_kwh, "--energy-kwh", "kWh")
-    pit_energy_kwh = _check_positive(pit_energy_kwh, "--pit-energy-kwh", "kWh", allow_zero=True)
-    pit_time_s = _check_positive(pit_time_s, "--pit-time-s", "seconds", allow_zero=True)
+    energy_kwh = check_positive(energy_kwh, "--energy-kwh", "kWh")
+    pit_energy_kwh = check_positive(pit_energy_kwh, "--pit-energy-kwh", "kWh", allow_zero=True)
+    pit_time_s = check_positive(pit_time_s, "--pit-time-s", "seconds", allow_zero=True)
     extra_laps = _check_extra_laps(extra_laps)
     after = curve if curve_after is None else curve_after
     duration_min = _check_duration(duration_min, [curve, after])
@@ -579,102 +578,3 @@ def plan_race_with_stop(
 
 
 # -- where the curve comes from -------------------------------------------------------------------
-
-
-def _parse_numbers(text: str, option: str, count: int | None = None) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise UserError(f"{option} {text!r}: give comma-separated numbers, e.g. 1.0,2.0") from None
-    if count is not None and len(values) != count:
-        raise UserError(f"{option} {text!r}: give exactly {count} comma-separated numbers")
-    return values
-
-
-def curve_from_options(
-    curve_path: str | Path | None = None,
-    coeffs: str | None = None,
-    domain: str | None = None,
-    unconstrained_lap_s: float | None = None,
-    option: str = "--curve",
-) -> EnergyCurve:
-    """The energy curve named on the command line: a results file, or coefficients plus a domain.
-
-    ``unconstrained_lap_s`` overrides (or supplies) the lap time above the domain.
-    """
-    if curve_path is not None and (coeffs is not None or domain is not None):
-        raise UserError(
-            f"{option} and --coeffs/--domain both given; give a results file or coefficients, not both"
-        )
-    if curve_path is not None:
-        curve = read_fit(curve_path)
-    elif coeffs is not None or domain is not None:
-        if coeffs is None or domain is None:
-            raise UserError(
-                "--coeffs and --domain go together: e.g. --coeffs 3.063,-22.32,67.24,-100.1,138.3 "
-                "--domain 1.0,2.0"
-            )
-        curve = EnergyCurve(
-            coefficients=_parse_numbers(coeffs, "--coeffs"),
-            domain_kwh=_parse_numbers(domain, "--domain", 2),
-            source="--coeffs/--domain",
-        )
-    else:
-        raise UserError(f"no curve: give {option} FILE.h5, or --coeffs a,b,c,d,e with --domain LO,HI")
-    if unconstrained_lap_s is not None:
-        unconstrained_lap_s = _check_positive(unconstrained_lap_s, "--unconstrained-lap-s", "seconds")
-        curve = EnergyCurve(
-            coefficients=curve.coefficients,
-            domain_kwh=curve.domain_kwh,
-            unconstrained_lap_s=unconstrained_lap_s,
-            unconstrained_energy_kwh=curve.unconstrained_energy_kwh,
-            rmse_s=curve.rmse_s,
-            n_points=curve.n_points,
-            source=curve.source,
-        )
-    return curve
-
-
-def plan_from_options(
-    *,
-    energy_kwh,
-    curve: str | Path | None = None,
-    coeffs: str | None = None,
-    domain: str | None = None,
-    unconstrained_lap_s=None,
-    duration_min=DEFAULT_DURATION_MIN,
-    extra_laps=0,
-    pitstop: bool = False,
-    pit_energy_kwh=None,
-    pit_time_s=None,
-    curve_after: str | Path | None = None,
-) -> tuple[StintPlan, EnergyCurve, EnergyCurve | None]:
-    """The ``race-plan`` command: (plan, curve, curve after the stop) from command-line values."""
-    if energy_kwh is None:
-        raise UserError("--energy-kwh is required: the race energy in kWh (e.g. 52 for Gen2, 51 for Gen3)")
-    if not pitstop:
-        stray = [
-            name
-            for name, value in (
-                ("--pit-energy-kwh", pit_energy_kwh),
-                ("--pit-time-s", pit_time_s),
-                ("--curve-after", curve_after),
-            )
-            if value is not None
-        ]
-        if stray:
-            raise UserError(f"{stray[0]} only applies with --pitstop; add --pitstop or drop it")
-    before = curve_from_options(curve, coeffs, domain, unconstrained_lap_s)
-    if not pitstop:
-        return plan_race(before, energy_kwh, duration_min, extra_laps), before, None
-    after = read_fit(curve_after) if curve_after is not None else None
-    plan = plan_race_with_stop(
-        before,
-        energy_kwh,
-        duration_min=duration_min,
-        extra_laps=extra_laps,
-        pit_energy_kwh=DEFAULT_PIT_ENERGY_KWH if pit_energy_kwh is None else pit_energy_kwh,
-        pit_time_s=DEFAULT_PIT_TIME_S if pit_time_s is None else pit_time_s,
-        curve_after=after,
-    )
-    return plan, before, after
