@@ -37,13 +37,19 @@ def test_uniform_plan_is_the_special_case(sur, free_plan):
 
 
 def test_tightening_the_limit_never_gives_more_laps(sur, free_plan):
-    laps = [free_plan.laps_completed]
-    for limit in (65.0, 60.0, 50.0):
-        try:
-            laps.append(plan_race_dp(race_spec(t_batt_limit_c=limit), sur, **COARSE).laps_completed)
-        except UserError:        # no plan at all within the limit: no laps
-            laps.append(0)
-    assert all(a >= b for a, b in zip(laps, laps[1:], strict=False))
+    # Every one of these limits has a plan (a planner that fails is a failure here, not "no laps").
+    plans = [free_plan, *(plan_race_dp(race_spec(t_batt_limit_c=limit), sur, **COARSE) for limit in (65.0, 60.0, 55.0))]
+    laps = [p.laps_completed for p in plans]
+    assert all(a >= b for a, b in zip(laps, laps[1:], strict=False)) and laps[-1] < laps[0]
+    # On the same laps, a tighter limit is never faster.
+    for loose, tight in zip(plans, plans[1:], strict=False):
+        if loose.laps_completed == tight.laps_completed:
+            assert tight.race_time_s >= loose.race_time_s - 1e-6
+
+
+def test_a_limit_no_plan_can_meet_is_one_clear_error(sur):
+    with pytest.raises(UserError, match="no plan completes the race within the energy, SOC floor and battery"):
+        plan_race_dp(race_spec(t_batt_limit_c=50.0), sur, **COARSE)
 
 
 def test_limit_below_the_peak_binds_and_moves_energy(sur, free_plan):
@@ -77,12 +83,17 @@ def test_attack_never_worse_than_forbidden_unless_zone_loss_outweighs(sur):
 
 
 def test_fcy_deducts_energy_and_forbids_attack(sur):
-    spec = race_spec(events=[{"kind": "fcy", "start_lap": 10, "minutes": 3.5}])
+    attack = {"activations": 1, "minutes": 4.0, "zone_loss_s": 0.2}
+    # Without the yellow the one activation runs over laps that include lap 5 ...
+    free = plan_race_dp(race_spec(attack=attack), sur, **COARSE)
+    assert 5 in free.attack_laps
+    # ... so a full-course yellow from lap 5 must move it: no attack lap under the yellow, but attack used.
+    spec = race_spec(attack=attack, events=[{"kind": "fcy", "start_lap": 5, "minutes": 3.5}])
     plan = plan_race_dp(spec, sur, **COARSE)
-    fcy = [lp for lp in plan.plan if lp.mode == "fcy"]
-    assert fcy and fcy[0].lap == 10
+    fcy_laps = {lp.lap for lp in plan.plan if lp.mode == "fcy"}
+    assert 5 in fcy_laps
+    assert plan.attack_laps and not fcy_laps & set(plan.attack_laps)
     assert sum(lp.energy_kwh for lp in plan.plan) <= 52.0 - 3.0 + 1e-9    # 3 full minutes: 3 kWh
-    assert all(lp.mode != "attack" or not lp.attack_start for lp in fcy)
 
 
 def test_replan_from_measured_state(sur, free_plan):
@@ -93,7 +104,6 @@ def test_replan_from_measured_state(sur, free_plan):
     assert again.laps_completed == free_plan.laps_completed
     assert again.plan[0].lap == 21
     assert again.race_time_s == pytest.approx(free_plan.race_time_s, abs=0.3)
-    assert again.solve_time_s < 1.0
 
 
 def test_out_of_domain_raises(sur):

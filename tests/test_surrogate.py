@@ -51,7 +51,16 @@ def test_build_resumes_fits_and_checks_domain(race_file, tmp_path, fake_problem)
     sur = read_surrogate(out)
     errors = sur.errors()["race"]
     assert {"lap_time_s", "energy_kwh", "delta_t_k", "delta_soc"} <= set(errors)
-    assert all(np.isfinite(v["rmse"]) for v in errors.values())
+    # The reported errors are the fits' real residuals at the stored points (recomputed here from the
+    # points the file keeps), so a fit that drifts from its laps shows in `surrogate build`'s table.
+    import h5py
+
+    with h5py.File(out) as f:
+        e_pts, laps = f["surrogate/points/race/energy_kwh"][()], f["surrogate/points/race/lap_time_s"][()]
+    residual = np.array([sur.lap_time_s("race", e) for e in e_pts]) - laps
+    assert errors["lap_time_s"]["max_error"] == pytest.approx(np.max(np.abs(residual)), rel=1e-9)
+    assert errors["lap_time_s"]["rmse"] == pytest.approx(np.sqrt(np.mean(residual**2)), rel=1e-9)
+    assert all(np.isfinite(v["rmse"]) and v["rmse"] <= v["max_error"] + 1e-15 for v in errors.values())
     lo, hi = sur.energy_domain("race")
     assert sur.lap_time_s("race", lo) > sur.lap_time_s("race", hi)
     with pytest.raises(SurrogateDomainError):
