@@ -90,8 +90,10 @@ def test_lift_points_come_before_braking(track):
 def test_bad_sector_counts(track):
     sol = _solution(track)
     for bad in (0, -3, 10_000, True):
-        with pytest.raises(UserError, match="--sectors"):
+        # The library names its argument; the CLI words the same message with the flag.
+        with pytest.raises(UserError, match="^sectors: ") as raised:
             sector_sheet(sol, track, bad)
+        assert raised.value.worded_for().startswith("--sectors: ")
 
 
 def test_sectors_through_the_cli(cli, fake_problem, write_study, tmp_path):

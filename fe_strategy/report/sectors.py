@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from fe_strategy.errors import UserError
+from fe_strategy.errors import OptionError, UserError
 from fe_strategy.ocp.lap_metrics import TORQUE_TOL_NM  # torques below it count as zero
 
 MAX_SECTORS = 1000
@@ -142,8 +142,8 @@ def sector_sheet(solution, track=None, n_sectors: int | None = None, case_id: st
     length = float(s[-1])
     if n_sectors is not None:
         if isinstance(n_sectors, bool) or not isinstance(n_sectors, int) or not 1 <= n_sectors <= MAX_SECTORS:
-            raise UserError(f"--sectors: {n_sectors!r} is not allowed; give a whole number of sectors in "
-                            f"[1, {MAX_SECTORS}]")
+            raise OptionError("sectors", f"{{option}}: {n_sectors!r} is not allowed; give a whole number of sectors "
+                              f"in [1, {MAX_SECTORS}]")
         bounds = [length * k / n_sectors for k in range(n_sectors + 1)]
         names = [f"S{k + 1}" for k in range(n_sectors)]
         inside = [[] for _ in range(n_sectors)]

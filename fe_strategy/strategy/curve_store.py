@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fe_strategy.errors import UserError
+from fe_strategy.errors import OptionError, UserError
 from fe_strategy.ocp.conditions import CONDITION_FIELDS
 from fe_strategy.strategy.energy_curve import (
     DEFAULT_BINDING_TOL_KWH,
@@ -88,7 +88,7 @@ def fit_file(path: str | Path, degree: int = 4, case_ids: list[str] | None = Non
     ``case_ids`` every result must share all case fields but the energy cap (one sweep per file).
     """
     if isinstance(degree, bool) or not isinstance(degree, int) or not 1 <= degree <= 10:
-        raise UserError(f"--degree {degree!r}: give a whole number in [1, 10]")
+        raise OptionError("degree", f"{{option}} {degree!r}: give a whole number in [1, 10]")
     summaries = results.read_summaries(path, case_ids)
     if not summaries:
         raise UserError(f"{path}: no cases to fit; run `fe-strategy sweep energy STUDY.toml --out {path}` first")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fe_strategy.errors import UserError
+from fe_strategy.errors import OptionError, UserError
 from fe_strategy.study.runner import Reporter, StudyRun, run_study
 from fe_strategy.study.spec import ResolvedStudy, expand_cases, load_study, resolve_study
 
@@ -196,7 +196,7 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
     ``after_study(result)``: after each study's solves, counted in its wall time, before
     ``reporter.study_end``; ``after_batch(batch)``: after the last study, before ``reporter.batch_end``."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise UserError(f"--workers: {workers!r} is not allowed; give a whole number >= 1")
+        raise OptionError("workers", f"{{option}}: {workers!r} is not allowed; give a whole number >= 1")
     t_batch = time.perf_counter()
     out_dir = Path(out_dir)
     loaded = load_batch(directory, mesh_intervals)
@@ -206,9 +206,9 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UserError(f"--out-dir {out_dir}: cannot create the folder ({exc.strerror})") from None
+        raise OptionError("out_dir", f"{{option}} {out_dir}: cannot create the folder ({exc.strerror})") from None
     if not out_dir.is_dir():
-        raise UserError(f"--out-dir {out_dir}: not a folder")
+        raise OptionError("out_dir", f"{{option}} {out_dir}: not a folder")
     from fe_strategy.study import store as results
 
     for out in outs:

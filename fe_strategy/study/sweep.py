@@ -202,7 +202,7 @@ def _base_case(spec, path, parameter: str, case: str | None) -> tuple[str | None
         for cid, fields_ in bases:
             if cid == case:
                 return cid, fields_
-        raise UserError(f"--case {case!r}: not a case of {path}; its cases: {', '.join(ids) or '(none)'}")
+        raise OptionError("case", f"{{option}} {case!r}: not a case of {path}; its cases: {', '.join(ids) or '(none)'}")
     if len(bases) > 1:
         shown = ", ".join(ids[:8]) + (", ..." if len(ids) > 8 else "")
         raise UserError(f"{path}: {len(bases)} cases ({shown}); a sweep varies one case: choose it with --case ID")

@@ -26,7 +26,7 @@ from fe_strategy.data.track.io import (
 )
 from fe_strategy.data.track.model import CORNER_CURVATURE_PER_M, GRID_STEP_M, Corner, Track, find_crossing
 from fe_strategy.data.track.smoothing import fit_closed_curve, project_to_curve, resample_by_arc_length
-from fe_strategy.errors import UserError
+from fe_strategy.errors import OptionError, UserError
 
 __all__ = ["CORNER_CURVATURE_PER_M", "Corner", "Track", "TRACKS_DIR", "load_track", "shipped_tracks"]
 
@@ -64,8 +64,8 @@ def load_track(name_or_path: str | Path, width_m: float | None = None) -> Track:
     if width_m is not None:
         if isinstance(width_m, bool) or not isinstance(width_m, int | float) or not math.isfinite(width_m) \
                 or width_m <= 0:
-            raise UserError(f"--width-m: {width_m!r} is not allowed; give the total track width in metres "
-                            "(> 0)")
+            raise OptionError("width_m", f"{{option}}: {width_m!r} is not allowed; give the total track width in "
+                              "metres (> 0)")
         width_m = float(width_m)
     sidecar, data = _resolve(name_or_path)
     stamp = tuple((str(p), p.stat().st_mtime_ns) for p in (sidecar.path if sidecar else None, data) if p)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 
-from fe_strategy.errors import UserError
+from fe_strategy.errors import OptionError
 from fe_strategy.strategy.race.plan import PlannedLaps, PlanState, RacePlan
 from fe_strategy.strategy.race.polish import polish
 from fe_strategy.strategy.race.search import plan_with_soc_map
@@ -68,7 +68,7 @@ def plan_race_dp(spec, sur: Surrogate, start: PlanState | None = None, *, attack
     t_begin = time.perf_counter()
     start = start or PlanState()
     if start.lap < 1:
-        raise UserError(f"--from-lap {start.lap}: laps count from 1")
+        raise OptionError("from_lap", f"{{option}} {start.lap}: laps count from 1")
     energy_step = energy_step_kwh or spec.dp.energy_step_kwh
     temperature_step = temperature_step_k or spec.dp.temperature_step_k
     if no_limit:
