@@ -106,3 +106,32 @@ def test_serial_two_workers_dask_and_a_resumed_run_agree_exactly(drifting, write
         np.testing.assert_array_equal(_laps(run.path), ref)
         assert sorted(run.included) == sorted(serial.included)
     assert not _rises(_laps(resumed.path))
+
+
+def _single_start_problem(track, car, mesh, phases):
+    # One cold start (the racing line), so the chains drift as they did before the multi-start: the case of
+    # issue 15, where a chain run down from 0.8 kWh reaches 0.5 kWh about 1 s slower than a cold start nearby.
+    from fe_strategy.ocp.ipopt import SolverOptions
+    from fe_strategy.ocp.problem import LapProblem
+
+    return LapProblem(track, car, mesh, phases, SolverOptions(cold_starts=("racing_line",)))
+
+
+@pytest.mark.slow
+def test_a_real_sweep_in_a_bad_chain_order_ends_monotone(write_study, tmp_path):
+    """The real lap OCP on test_circuit (40 intervals): the first chain runs down from 0.8 kWh and drifts
+    into a slow optimum at 0.5 kWh, slower than the next chain's cold 0.495 kWh lap; the rule re-solves it
+    from that lap, and every lap then falls as the cap rises."""
+    caps = "0.8, 0.7, 0.6, 0.5, 0.495, 0.49, 0.485, 0.48"   # two chains of four: [0.8 .. 0.5], [0.495 .. 0.48]
+    study = write_study(f'[defaults]\npower_mode = "race"\n[grid]\nenergy_cap_kwh = [{caps}]\n', name="bad_order",
+                        intervals=40)
+    run = run_study(study, tmp_path / "bad.h5", chain_cases=4, polish=False, problem_factory=_single_start_problem)
+    assert all(s.ok for s in run.summaries)
+    laps = _laps(run.path)
+    assert not _rises(laps), laps
+    # The chain's 0.5 kWh lap was slower than the tighter 0.495 kWh lap, and the rule replaced it from there.
+    by_id = {s.case_id: s for s in run.summaries}
+    assert "e0.5" in run.included
+    (record,) = [r for r in by_id["e0.5"].resolves if r["kind"] == "inclusion"]
+    assert record["before_s"] > by_id[record["from"]].lap_time_s > record["after_s"]
+    assert by_id[record["from"]].spec["energy_cap_kwh"] < 0.5
