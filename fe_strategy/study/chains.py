@@ -235,7 +235,7 @@ def run_chain(job: ChainJob) -> Iterator[tuple]:
             if _CTRL_C.hit or solution.stats.user_stopped:
                 raise KeyboardInterrupt  # Ctrl-C inside IPOPT: stop here, do not store this case
             stats = solution.stats
-            # The NLP vectors travel with the outcome (about 0.2 MB): the boundary polish warm-starts from them.
+            # The NLP vectors travel with the outcome: the boundary polish warm-starts from them (decisions.md).
             outcome = CaseOutcome(task.case_id, stats.status, stats.message, solution,
                                   parent if stats.warm_started else None, time.perf_counter() - t0)
             if stats.ok:

@@ -17,8 +17,8 @@ from fe_strategy.ocp.conditions import LIMITS
 
 #: The limits of inclusion: the caps and requirements of ``LapConditions`` and the RESS power limit.
 INCLUSION_LIMITS: tuple[str, ...] = (*LIMITS, "power_limit_kw")
-#: A case counts as slower than a tighter one when its lap is longer by more than this fraction: above
-#: the solver's convergence noise (1e-6 relative), below any difference a race engineer would act on.
+#: A case counts as slower than a tighter one when its lap is longer by more than this fraction: above the
+#: solver's noise, below what a race engineer would act on (decisions.md, "Inclusion threshold").
 INCLUSION_REL_TOL = 1e-5
 #: Fields that only label a case (the power mode names the power limit).
 LABELS = ("power_mode",)
