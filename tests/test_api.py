@@ -26,9 +26,10 @@ def test_the_readme_example_runs_and_its_laps_behave(capsys):
     assert sol.energy_kwh == pytest.approx(1.6, abs=1e-4)        # the cap binds
     times = curve.lap_time_s
     assert set(times) == {2.0, 1.8, 1.6}
-    # Less energy, a slower lap; and the sweep's 1.6 kWh lap is the same physics as the direct solve.
+    # Less energy, a slower lap; and the sweep's 1.6 kWh lap is the same problem as the direct solve, from
+    # another start: the same lap up to the spread of local optima (0.04 % measured; 0.5 % allowed).
     assert times[1.6] > times[1.8] > times[2.0]
-    assert times[1.6] == pytest.approx(sol.lap_time_s, rel=2e-2)
+    assert times[1.6] == pytest.approx(sol.lap_time_s, rel=5e-3)
     assert "t_lap =" in capsys.readouterr().out
 
 

@@ -15,6 +15,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import numpy as np
+
 from fe_strategy.errors import ConditionsError
 
 POWER_MODES = ("race", "attack", "qualifying")
@@ -127,8 +129,6 @@ class LapConditions:
 
     def params(self, car):
         """The NLP parameter vector of these conditions (order: ``PARAMETERS``)."""
-        import numpy as np
-
         c = self.resolve(car)
         return np.array([c.t_ambient_c + 273.15, c.resistance_scale, c.cooling_scale, c.t_batt0_c + 273.15, c.soc0])
 
@@ -159,8 +159,6 @@ DISTANCE_SCALES: dict[str, float] = {n: i.distance_scale for n, i in CONDITION_I
 
 def cap_tolerance(name: str, cap):
     """How far below ``cap`` a lap may stop and still count as meeting it (the cap binds)."""
-    import numpy as np
-
     return np.maximum(CONDITION_INFO[name].binding_tol, BINDING_TOL_REL * np.abs(cap))
 
 

@@ -101,6 +101,7 @@ class Variable:
     variants: tuple[str, ...] = VARIANTS
     cap: str | None = None                      # the condition that bounds its value at the lap's end
     cap_factor: float = 1.0                     # the cap's unit to the variable's
+    channel_unit: str = ""                      # the channel's unit where it differs from the variable's
 
     @property
     def channel_name(self) -> str:
@@ -152,7 +153,7 @@ VARIABLES: tuple[Variable, ...] = (
     *(_wheel(i) for i in range(1, 5)),
     Variable("dt_batt", "state", "K", _const(1.0), _sym(MAX_TEMPERATURE_RISE_K),
              "battery temperature rise since the lap start (eq. 43, 50)", channel="t_batt_c", offset="t_batt0_c",
-             starts_at_zero=True, cap="delta_t_cap_k"),
+             starts_at_zero=True, cap="delta_t_cap_k", channel_unit="degC"),
     Variable("dsoc", "state", "-", _const(0.05), _soc_bounds, "SOC change since the lap start", channel="soc",
              offset="soc0", starts_at_zero=True),
     Variable("energy", "state", "J", _const(5.0e6), lambda ctx: (-INF, INF), "net RESS energy used since the lap "
@@ -221,7 +222,7 @@ def channel_units() -> dict[str, str]:
     """Units of the channels the variables become."""
     out: dict[str, str] = {}
     for v in VARIABLES:
-        out.setdefault(v.channel_name, "degC" if v.offset == "t_batt0_c" else v.unit)
+        out.setdefault(v.channel_name, v.channel_unit or v.unit)
     return out
 
 

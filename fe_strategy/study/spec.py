@@ -74,7 +74,7 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
 
 
-def _case_field(name: str, info: ConditionInfo, annotation: Any) -> tuple[Any, Any]:
+def _case_field(info: ConditionInfo, annotation: Any) -> tuple[Any, Any]:
     """The pydantic field of one condition, from its declaration in LapConditions."""
     limits: dict[str, float] = {}
     if info.low is not None:
@@ -84,11 +84,10 @@ def _case_field(name: str, info: ConditionInfo, annotation: Any) -> tuple[Any, A
     return (annotation | None, _f(info.doc, info.allowed, **limits))
 
 
-_CONDITION_TYPES = {f.name: f.type for f in dataclasses.fields(LapConditions)}
 _CASE_FIELD_DEFS: dict[str, Any] = {
     "power_mode": (Literal["race", "attack", "qualifying"] | None,
                    _f(CONDITION_INFO["power_mode"].doc, CONDITION_INFO["power_mode"].allowed)),
-    **{name: _case_field(name, CONDITION_INFO[name], float) for name in CONDITION_FIELDS},
+    **{name: _case_field(CONDITION_INFO[name], float) for name in CONDITION_FIELDS},
     "car": (str | None, _f("shipped car name or car file for this case (default: the study's car)",
                            "a shipped car name or a path to a car .toml file", min_length=1)),
 }
