@@ -20,6 +20,7 @@ import os
 import numpy as np
 import pytest
 
+from fe_strategy.model import parameters as model_parameters
 from fe_strategy.ocp.solution import LapSolution, SolveStats
 
 
@@ -52,6 +53,8 @@ def _passes(s, v_limit, accel, decel):
 
 
 def synthetic_solution(track, car, mesh, conditions, phases=(), power_scale=1.0):
+    conditions = conditions.resolve(car)
+    car = conditions.car(car)           # the case's model parameters (mass, friction, aero, ...) in the car
     K, d = mesh.intervals, mesh.degree
     length = float(track.length_m)
     edges = np.linspace(0.0, length, K + 1)
@@ -74,7 +77,10 @@ def synthetic_solution(track, car, mesh, conditions, phases=(), power_scale=1.0)
         if ph.speed_cap_kmh is not None:
             v_cap[mask] = np.minimum(v_cap[mask], ph.speed_cap_kmh / 3.6)
     p_use = p_lim * power_scale
-    denom = np.maximum(m * np.abs(curv) - mu * q_lift, 1e-6)
+    # A wider track straightens the line: the curvature driven shrinks with the offset of both edges.
+    half_width = 0.5 * np.asarray(track.w_left(s) + track.w_right(s), dtype=float) - 0.5 * body.car_width_m
+    curv_line = curv * half_width / np.maximum(half_width + conditions.width_offset_m, 0.1)
+    denom = np.maximum(m * np.abs(curv_line) - mu * q_lift, 1e-6)
     v_limit = np.minimum(np.sqrt(mu * m * G / denom), v_cap)
 
     def accel(v, i):
@@ -221,7 +227,7 @@ class FakeLapProblem:
         status, ipopt, message = "optimal", "Solve_Succeeded", "IPOPT converged to the requested tolerance"
         scale = 1.0
         ch, w = synthetic_solution(self.track, self.car, self.mesh, conditions, self.phases, scale)
-        sol = self._make(conditions, ch, w, status, ipopt, message, warm_start)
+        sol = self._make(conditions, ch, w, status, ipopt, message, warm_start, scale)
 
         def violates(solution):
             return ((conditions.energy_cap_kwh is not None and solution.energy_kwh > conditions.energy_cap_kwh)
@@ -241,7 +247,7 @@ class FakeLapProblem:
                 else:
                     lo = mid
             ch, w = synthetic_solution(self.track, self.car, self.mesh, conditions, self.phases, lo)
-            sol = self._make(conditions, ch, w, status, ipopt, message, warm_start)
+            sol = self._make(conditions, ch, w, status, ipopt, message, warm_start, lo)
         if conditions.lap_time_max_s is not None and sol.lap_time_s > conditions.lap_time_max_s:
             return self._make(conditions, ch, w, "infeasible", "Infeasible_Problem_Detected",
                               "IPOPT detected local infeasibility: the lap time cannot be met", warm_start)
@@ -256,10 +262,27 @@ class FakeLapProblem:
             # real OCP's behaviour the feasibility-inclusion rule relies on).
             sol = LapSolution(stats=sol.stats, channels=dict(warm_start.channels), conditions=sol.conditions,
                               quadrature_weights_m=warm_start.quadrature_weights_m, primal=warm_start.primal,
-                              duals=warm_start.duals)
+                              duals=warm_start.duals, sensitivity=dict(warm_start.sensitivity))
         return sol
 
-    def _make(self, conditions, ch, w, status, ipopt, message, warm_start):
+    def _sensitivity(self, conditions, power_scale) -> dict[str, float]:
+        """Central differences of the synthetic lap time at the power scale used, for the model parameters
+        and the power limit (exact for a lap without a binding cap; a binding cap's slope is not modelled)."""
+        base = conditions.resolve(self.car)
+        out = {}
+        for name in (*model_parameters.NAMES, "width_offset_m", "power_limit_kw"):
+            value = getattr(base, name)
+            step = 1e-4 * max(abs(value), 1.0)
+            laps = []
+            for sign in (1.0, -1.0):
+                changed = dataclasses.replace(base, **{name: value + sign * step}) if name != "driveline_efficiency" \
+                    else dataclasses.replace(base, **{name: min(value + sign * step, 1.0)})
+                ch, w = synthetic_solution(self.track, self.car, self.mesh, changed, self.phases, power_scale)
+                laps.append((float(ch["t"][-1]), getattr(changed, name)))
+            out[name] = (laps[0][0] - laps[1][0]) / (laps[0][1] - laps[1][1])
+        return {**out, "energy_cap_kwh": 0.0, "delta_t_cap_k": 0.0, "resistance_scale": 0.0, "cooling_scale": 0.0}
+
+    def _make(self, conditions, ch, w, status, ipopt, message, warm_start, power_scale=None):
         n_nodes = len(ch["s"])
         offset = 0.0
         knob = os.environ.get("FE_FAKE_LOCAL_OPTIMA", "")  # the environment reaches spawned workers too
@@ -278,9 +301,11 @@ class FakeLapProblem:
                            iterations=35 if warm_start is not None else 300, solve_time_s=0.01,
                            time_in_functions_s=0.004, time_in_solver_s=0.006, n_variables=22 * n_nodes,
                            n_constraints=25 * n_nodes, stages=[{"stage": "fake", "iterations": 1}])
+        ok = status in ("optimal", "acceptable")
+        sensitivity = self._sensitivity(conditions, power_scale) if ok and power_scale is not None else {}
         return LapSolution(stats=stats, channels=ch, conditions=dataclasses.asdict(conditions),
                            quadrature_weights_m=w, primal=np.array([offset, 0.0, 0.0]),
-                           duals=(np.zeros(3), np.zeros(3)))
+                           duals=(np.zeros(3), np.zeros(3)), sensitivity=sensitivity)
 
 
 def _feasible_start(start, conditions) -> bool:

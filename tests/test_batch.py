@@ -51,11 +51,11 @@ class ScaledFake(FakeLapProblem):
 
     SCALE = 1.5
 
-    def _make(self, conditions, ch, w, status, ipopt, message, warm_start):
+    def _make(self, conditions, ch, w, status, ipopt, message, warm_start, power_scale=None):
         ch = dict(ch)
         for key in ("energy_j", "power_ress", "power_drive_ress", "power_regen_ress", "current", "q_irr"):
             ch[key] = ch[key] * self.SCALE
-        return super()._make(conditions, ch, w, status, ipopt, message, warm_start)
+        return super()._make(conditions, ch, w, status, ipopt, message, warm_start, power_scale)
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from fe_strategy.errors import UserError
+from fe_strategy.model.parameters import base_values
 from fe_strategy.ocp.conditions import LapConditions, Phase
 from fe_strategy.ocp.mesh import Mesh
 from fe_strategy.study.spec import expand_cases, grid_case_id, load_study, parse_study, resolve_study
@@ -137,13 +138,14 @@ def test_resolution_to_lap_conditions():
     study = resolve_study(spec)
     a, b, c = study.cases
     car = a.car
+    # Left unset, the model parameters (mass, aero, battery scales, ...) are the car's own values.
+    car_values = base_values(car)
+    assert car_values["cooling_scale"] == car.cooling.cooling_scale and car_values["mass_kg"] == car.body.mass_kg
     assert a.conditions == LapConditions(power_mode="qualifying", power_limit_kw=car.power_limit_kw("qualifying"),
-                                         soc0=1.0, t_batt0_c=30.0,
-                                         t_ambient_c=30.0, cooling_scale=car.cooling.cooling_scale)
+                                         soc0=1.0, t_batt0_c=30.0, t_ambient_c=30.0, **car_values)
     assert a.fields["power_mode"] == "qualifying" and a.fields["t_batt0_c"] == 30.0  # battery at the ambient
     assert b.conditions == LapConditions(power_limit_kw=150.0, energy_cap_kwh=1.6, delta_t_cap_k=1.5, soc0=0.5,
-                                         t_batt0_c=43.0, t_ambient_c=30.0, resistance_scale=1.2,
-                                         cooling_scale=car.cooling.cooling_scale)
+                                         t_batt0_c=43.0, t_ambient_c=30.0, **{**car_values, "resistance_scale": 1.2})
     assert b.fields["power_mode"] is None  # the limit was given directly, replacing the defaults' mode
     assert c.conditions.power_limit_kw == car.power_limit_kw("race")
     assert c.conditions.cooling_scale == 2.0 and c.conditions.lap_time_max_s == 100.0

@@ -205,11 +205,28 @@ def _sheet_table(sheet) -> Table:
     return table
 
 
+def _sensitivity_table(summ) -> Table:
+    table = Table(title=f"{summ.case_id}: lap-time sensitivities (envelope theorem, from the solve's multipliers)",
+                  title_justify="left", caption="a parameter that is not binding (a cap that is not reached) has 0")
+    for col in ("parameter", "d lap time / d parameter", "unit", "typical change", "lap time change [s]"):
+        table.add_column(escape(col), justify="left" if col in ("parameter", "unit", "typical change") else "right")
+    rows = summ.sensitivity_rows()
+    if not summ.ok or not rows:
+        raise UserError(f"case {summ.case_id!r}: no sensitivities (status {summ.status}"
+                        + ("" if summ.ok else f": {summ.message}") + "; a solved lap carries them)")
+    for name, value, unit, effect, change in rows:
+        table.add_row(name, f"{value:.6g}", escape(unit), escape(change), f"{effect:+.4f}")
+    return table
+
+
 def _case_details(summ) -> Table:
     table = Table(title=f"case {summ.case_id}", title_justify="left", show_header=False)
     table.add_column("field")
     table.add_column("value", overflow="fold")
     for key, value in summ.to_json().items():
+        if key == "sensitivity":
+            table.add_row(key, "show --case ID --sensitivity")
+            continue
         table.add_row(key, escape("-" if value is None else f"{value:g}" if isinstance(value, float) else str(value)))
     table.add_row("spec_hash", summ.spec_hash)
     return table
@@ -223,9 +240,12 @@ def show(
     case: str = typer.Option(None, "--case", metavar="ID", help="One case: its details, or its sectors."),
     sectors: bool = typer.Option(False, "--sectors", help="Per-sector sheet of --case (between corner exits, "
                                  "or `--sectors N`: N equal sectors)."),
+    sensitivity: bool = typer.Option(False, "--sensitivity", help="The lap-time sensitivities of --case, "
+                                     "largest effect of a typical change first."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ) -> None:
-    """The case table of a results file, one case's details, or its sector sheet (--sectors [N])."""
+    """The case table of a results file, one case's details, its sector sheet (--sectors [N]) or its lap-time
+    sensitivities (--sensitivity)."""
     from fe_strategy.study import store as results
 
     if n_sectors and not sectors:
@@ -246,7 +266,12 @@ def show(
         else:
             _console().print(_sheet_table(sheet))
         return
+    if sensitivity and case is None:
+        raise UserError("--sensitivity: give the case with --case ID")
     summaries = results.read_summaries(file, [case] if case else None)
+    if sensitivity and not as_json:
+        _console().print(_sensitivity_table(summaries[0]))
+        return
     if as_json:
         typer.echo(json.dumps([s.to_json() for s in summaries], allow_nan=False))
         return

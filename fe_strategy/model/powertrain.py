@@ -130,7 +130,7 @@ def ress_power(car: Car, p_rear, p_front):
     """RESS power (positive discharging) from the motor shaft powers and the powertrain efficiency:
     P_shaft / eta when driving, P_shaft eta when regenerating (eta = 1: RESS power = shaft power)."""
     eta = car.driveline.powertrain_efficiency
-    if eta >= 1.0:
+    if isinstance(eta, int | float) and eta >= 1.0:   # a number; a symbol (NLP parameter) takes the general form
         return p_rear + p_front
     total = 0.0
     for p in (p_rear, p_front):

@@ -3,9 +3,9 @@
 CasADi generates C for the NLP's functions (objective, constraints, their Jacobian and the Hessian
 of the Lagrangian; the node model is a loop over the mapped function, so the code does not grow
 with the mesh), gcc compiles it once, and IPOPT loads the library.  The cache key is a hash of the
-generated source, so a changed model, car, circuit or mesh compiles anew and nothing stale is loaded.
-Track data (curvature, interval widths) are constants of the NLP: as parameters they made the
-generated Jacobian and Hessian code far larger (138 MB of C at 300 intervals).
+generated source, so a changed model, car or mesh size compiles anew and nothing stale is loaded.  The
+circuit is an NLP parameter, not part of the code: a circuit never seen before compiles nothing when its
+(car, mesh size, degree) is cached.
 
 Set ``FE_STRATEGY_CODEGEN=0`` to evaluate with CasADi's virtual machine instead (no compiler needed);
 the cache lives in ``$FE_STRATEGY_CACHE`` or ``~/.cache/fe-strategy``.
@@ -23,6 +23,8 @@ from pathlib import Path
 import casadi as ca
 
 COMPILE_FLAGS = ("-O1", "-fPIC", "-shared")
+#: The libraries this process compiled (cache misses), in order: what the compile-count test counts.
+COMPILED: list[Path] = []
 
 
 def enabled() -> bool:
@@ -58,4 +60,5 @@ def compiled_library(solver: ca.Function, name: str) -> Path:
         tmp_target = target.with_suffix(f".{os.getpid()}.tmp")
         shutil.copyfile(partial, tmp_target)
         os.replace(tmp_target, target)
+        COMPILED.append(target)
         return target

@@ -18,6 +18,7 @@ from typing import Any, Literal
 import numpy as np
 
 from fe_strategy.errors import ConditionsError
+from fe_strategy.model import parameters as model_parameters
 
 POWER_MODES = ("race", "attack", "qualifying")
 KWH_J = 3.6e6
@@ -43,6 +44,7 @@ class ConditionInfo:
     reached_by: str | None = None         # caps: the lap figure that reaches it (energy_kwh, delta_t_k)
     choices: tuple[str, ...] = ()
     limit: bool = False                   # a limit: "none" is its loosest value and a lower value is tighter
+    model_parameter: bool = False         # a car value the model reads (fe_strategy.model.parameters)
 
 
 def _condition(default: Any, **info) -> Any:
@@ -81,13 +83,42 @@ class LapConditions:
     t_ambient_c: float = _condition(
         25.0, unit="degC", doc="ambient air temperature, degC", distance_scale=10.0, grid_prefix="ta",
         **_TEMPERATURE)
-    resistance_scale: float = _condition(
-        1.0, unit="-", doc="multiplier on the battery resistance R(SOC) (sec. 4.3.3)", allowed="a number in (0, 5]",
-        low=0.0, low_open=True, high=5.0, distance_scale=0.5, grid_prefix="r")
+    resistance_scale: float | None = _condition(
+        None, unit="-", doc="multiplier on the battery resistance R(SOC) (sec. 4.3.3; default: the car's)",
+        allowed="a number in (0, 5] or \"none\" (the car's)", low=0.0, low_open=True, high=5.0, none_word=True,
+        distance_scale=0.5, grid_prefix="r", model_parameter=True)
     cooling_scale: float | None = _condition(
         None, unit="-", doc="multiplier on the battery cooling h A (default: the car's)",
         allowed="a number in (0, 100] or \"none\" (the car's)", low=0.0, low_open=True, high=100.0,
-        none_word=True, distance_scale=1.0, grid_prefix="cool")
+        none_word=True, distance_scale=1.0, grid_prefix="cool", model_parameter=True)
+    # The car's correlation parameters (fe_strategy.model.parameters): NLP parameters, None = the car's.
+    mass_kg: float | None = _condition(
+        None, unit="kg", doc="total vehicle mass incl. driver (default: the car's)",
+        allowed="a number in (0, 5000] kg or \"none\" (the car's)", low=0.0, low_open=True, high=5000.0,
+        none_word=True, distance_scale=50.0, grid_prefix="m", model_parameter=True)
+    mu_scale: float = _condition(
+        1.0, unit="-", doc="factor on every peak tyre friction coefficient", allowed="a number in (0, 3]",
+        low=0.0, low_open=True, high=3.0, distance_scale=0.05, grid_prefix="mu", model_parameter=True)
+    lift_area_m2: float | None = _condition(
+        None, unit="m^2", doc="downforce area C_l A (default: the car's)",
+        allowed="a number in [-10, 20] m^2 or \"none\" (the car's)", low=-10.0, high=20.0, none_word=True,
+        distance_scale=0.5, grid_prefix="cla", model_parameter=True)
+    drag_area_m2: float | None = _condition(
+        None, unit="m^2", doc="drag area C_d A (default: the car's)",
+        allowed="a number in [0, 10] m^2 or \"none\" (the car's)", low=0.0, high=10.0, none_word=True,
+        distance_scale=0.2, grid_prefix="cda", model_parameter=True)
+    width_offset_m: float = _condition(
+        0.0, unit="m", doc="metres added to both usable half-widths of the track (negative narrows)",
+        allowed="a number in [-10, 10] m that leaves the track wider than the car", low=-10.0, high=10.0,
+        distance_scale=1.0, grid_prefix="w")
+    rolling_resistance: float | None = _condition(
+        None, unit="-", doc="rolling resistance force / normal load (default: the car's)",
+        allowed="a number in [0, 0.1] or \"none\" (the car's)", low=0.0, high=0.1, none_word=True,
+        distance_scale=0.005, grid_prefix="crr", model_parameter=True)
+    driveline_efficiency: float | None = _condition(
+        None, unit="-", doc="motor shaft power / RESS power when driving (default: the car's)",
+        allowed="a number in (0, 1] or \"none\" (the car's)", low=0.0, low_open=True, high=1.0, none_word=True,
+        distance_scale=0.05, grid_prefix="eta", model_parameter=True)
     lap_time_max_s: float | None = _condition(
         None, unit="s", doc="lap time the solution must not exceed, s", allowed="a number in (0, 3600] s or "
         "\"none\"", low=0.0, low_open=True, high=3600.0, none_word=True, distance_scale=5.0, grid_prefix="tmax",
@@ -110,8 +141,8 @@ class LapConditions:
 
     @property
     def resolved(self) -> bool:
-        """True when nothing is left to the car (power limit, battery start and cooling all set)."""
-        return None not in (self.power_limit_kw, self.t_batt0_c, self.cooling_scale)
+        """True when nothing is left to the car (power limit, battery start and the model parameters set)."""
+        return None not in (self.power_limit_kw, self.t_batt0_c, *(getattr(self, n) for n in MODEL_CONDITIONS))
 
     def resolve(self, car) -> LapConditions:
         """These conditions with the car's values filled in: the power limit of ``power_mode`` (race by
@@ -123,14 +154,32 @@ class LapConditions:
             changes["power_mode"] = self.power_mode or "race"
         if self.t_batt0_c is None:
             changes["t_batt0_c"] = float(self.t_ambient_c)
-        if self.cooling_scale is None:
-            changes["cooling_scale"] = float(car.cooling.cooling_scale)
+        car_values = model_parameters.base_values(car)
+        for name in MODEL_CONDITIONS:
+            if getattr(self, name) is None:
+                changes[name] = car_values[name]
         return dataclasses.replace(self, **changes) if changes else self
 
     def params(self, car):
         """The NLP parameter vector of these conditions (order: ``PARAMETERS``)."""
         c = self.resolve(car)
-        return np.array([c.t_ambient_c + 273.15, c.resistance_scale, c.cooling_scale, c.t_batt0_c + 273.15, c.soc0])
+        battery = [c.t_ambient_c + 273.15, c.resistance_scale, c.cooling_scale, c.t_batt0_c + 273.15, c.soc0]
+        return np.array([*battery, *(getattr(c, n) for n in model_parameters.NAMES)], dtype=float)
+
+    def car(self, car):
+        """``car`` with these conditions' model-parameter values (numbers): what the NLP's parameters make
+        of it, for guesses and checks outside the NLP."""
+        c = self.resolve(car)
+        return model_parameters.apply(car, {n: getattr(c, n) for n in MODEL_CONDITIONS})
+
+    def check_track(self, car, w_left_m, w_right_m) -> None:
+        """A width offset that leaves the track narrower than the car anywhere is an error."""
+        narrowest = float(np.min(np.asarray(w_left_m) + np.asarray(w_right_m))) + 2.0 * self.width_offset_m
+        if narrowest < car.body.car_width_m:
+            lowest = 0.5 * (car.body.car_width_m - narrowest) + self.width_offset_m
+            raise ConditionsError("width_offset_m", self.width_offset_m,
+                                  f"at least {lowest:.3f} m here: the track's narrowest point with the offset must "
+                                  f"stay wider than the car ({car.body.car_width_m:g} m)")
 
     def case_fields(self) -> dict[str, Any]:
         """The resolved case fields as stored with a case: power_mode (None when power_limit_kw was given
@@ -142,10 +191,12 @@ class LapConditions:
         return out
 
 
-#: NLP parameters of the conditions, in the order of ``LapConditions.params``.
-PARAMETERS = ("t_ambient_k", "resistance_scale", "cooling_scale", "t_batt0_k", "soc0")
-
 CONDITION_INFO: dict[str, ConditionInfo] = {f.name: f.metadata["condition"] for f in dataclasses.fields(LapConditions)}
+#: The conditions that are the car's values unless set (the battery scales and the model parameters).
+MODEL_CONDITIONS: tuple[str, ...] = tuple(n for n, i in CONDITION_INFO.items() if i.model_parameter)
+#: NLP parameters of the conditions, in the order of ``LapConditions.params``: the battery's, then the car's.
+BATTERY_PARAMETERS = ("t_ambient_k", "resistance_scale", "cooling_scale", "t_batt0_k", "soc0")
+PARAMETERS = (*BATTERY_PARAMETERS, *model_parameters.NAMES)
 #: The numeric conditions in the order stored and printed (power_mode resolves into power_limit_kw).
 CONDITION_FIELDS: tuple[str, ...] = tuple(n for n, i in CONDITION_INFO.items() if not i.choices)
 #: The limits ("none" is the loosest value, a lower one tighter).

@@ -17,11 +17,12 @@ import numpy as np
 
 from fe_strategy.data.cars import Car
 from fe_strategy.model import curvilinear
+from fe_strategy.model import parameters as model_parameters
 from fe_strategy.model.powertrain import motor_wheel_speed_limit_rads
 from fe_strategy.model.tyre import wheel_positions
 from fe_strategy.model.vehicle import evaluate
 from fe_strategy.ocp import variables
-from fe_strategy.ocp.conditions import PARAMETERS
+from fe_strategy.ocp.conditions import BATTERY_PARAMETERS, PARAMETERS
 
 # No pedal overlap (eq. 32-33): drive torque T_d >= 0 and the two braking torques (pedal T_b <= 0,
 # regen paddle T_p <= 0) are separate inputs; their complementarity T_d (T_b + T_p) = 0 is imposed by
@@ -85,9 +86,9 @@ def build_node_functions(car: Car, variant: str = "full") -> NodeFunctions:
     z = zs * z_scale
     X = dict(zip(state_names, ca.vertsplit(x), strict=True))
     Z = dict(zip(alg_names, ca.vertsplit(z), strict=True))
-    t_amb, r_scale, c_scale, t_b0, soc0 = ca.vertsplit(p)
+    battery_p, model_car = _split_parameters(car, p)
 
-    derivs, g = _node_equations(car, X, Z, w, (t_amb, r_scale, c_scale, t_b0, soc0), curv, qs)
+    derivs, g = _node_equations(model_car, X, Z, w, battery_p, curv, qs)
     fs = ca.vertcat(*[derivs[n] for n in state_names]) / x_scale
     gv = ca.vertcat(*[g[n] for n in path_names])
     sf = curvilinear.time_per_distance(X["u"], X["v"], X["n"], X["xi"], curv)
@@ -100,14 +101,23 @@ def build_node_functions(car: Car, variant: str = "full") -> NodeFunctions:
     zu = ca.SX.sym("z", nz)
     Xu = dict(zip(state_names, ca.vertsplit(xu), strict=True))
     Zu = dict(zip(alg_names, ca.vertsplit(zu), strict=True))
-    vx, fz, inp, pv, omega = _vehicle_vectors(car, Xu, Zu, ca.vertsplit(p), qs)
-    e = evaluate(car, vx, inp, fz, pv)
+    vx, fz, inp, pv, omega = _vehicle_vectors(model_car, Xu, Zu, battery_p, qs)
+    e = evaluate(model_car, vx, inp, fz, pv)
     sf = curvilinear.time_per_distance(Xu["u"], Xu["v"], Xu["n"], Xu["xi"], curv)
     names = [k for k in e if k not in ("xdot",)]
     outs = [ca.vertcat(*e[k]) if isinstance(e[k], list) else e[k] for k in names]
     outputs = ca.Function(f"lap_outputs_{variant}", [xu, zu, p, curv],
                           [*outs, sf, ca.vertcat(*omega)], ["x", "z", "p", "curvature"], [*names, "sf", "omega"])
     return NodeFunctions(variant, state_names, alg_names, path_names, x_scale, w_scale, z_scale, rhs, outputs)
+
+
+def _split_parameters(car: Car, p):
+    """The battery's parameters (list, order ``BATTERY_PARAMETERS``) and the car with the model parameters
+    as these symbols (order ``model.parameters.NAMES``)."""
+    values = ca.vertsplit(p)
+    n_battery = len(BATTERY_PARAMETERS)
+    return values[:n_battery], model_parameters.apply(car, dict(zip(model_parameters.NAMES, values[n_battery:],
+                                                                     strict=True)))
 
 
 def pedal_overlap(car: Car, X: dict):

@@ -22,6 +22,7 @@ from fe_strategy.ocp import variables
 from fe_strategy.ocp.conditions import KWH_J, LapConditions
 from fe_strategy.ocp.guess import quasi_static_guess
 from fe_strategy.ocp.ipopt import USER_STOP, converged, status_of
+from fe_strategy.ocp.sensitivity import lap_time_sensitivities
 from fe_strategy.ocp.solution import LapSolution, SolveStage, SolveStats, Stage
 from fe_strategy.ocp.solution_builder import build_solution, node_outputs
 from fe_strategy.ocp.transcription import OVERLAP_PENALTY, Transcription
@@ -63,7 +64,9 @@ def solve(problem, conditions: LapConditions, warm_start: LapSolution | None = N
                                      "torque together), which eq. 32-33 forbid")
     stats = _stats(status, final.ipopt_status, message, stages, t_start, tr)
     stats.starts = starts
-    return build_solution(problem, tr, xopt, duals, conditions, stats)
+    solved = status in ("optimal", "acceptable") and tr.variant == "full"
+    sensitivity = lap_time_sensitivities(tr, conditions, xopt, *duals) if solved else {}
+    return build_solution(problem, tr, xopt, duals, conditions, stats, sensitivity)
 
 
 def _without_overlap(problem, conditions: LapConditions, xopt, stages: list[SolveStage], start: str):
@@ -111,9 +114,9 @@ def provably_infeasible(problem, cond: LapConditions) -> str | None:
     - Time: no lap is shorter than the path length over the top speed the motor speed limit allows
       (with 20 % wheel slip), or over a phase's speed cap in that phase.
     """
-    car = problem.car
+    car = cond.car(problem.car)
     body, aero = car.body, car.aero
-    w = np.maximum(problem.w_left_nodes, problem.w_right_nodes)
+    w = np.maximum(problem.w_left_nodes, problem.w_right_nodes) + max(cond.width_offset_m, 0.0)
     stretch = np.clip(1.0 - w * np.abs(problem.curvature_nodes), 0.0, None)
     path_m = problem.grid.quadrature_weights_m * stretch[1:]
     if cond.energy_cap_kwh is not None:
@@ -199,8 +202,8 @@ def _cold(problem, conditions: LapConditions, stages: list[SolveStage], starts: 
 def _homotopy(problem, conditions: LapConditions, stages: list[SolveStage], line: str):
     """Quasi-static wheels from the quasi-steady guess along ``line``, then the 7-DOF car."""
     qs = problem.transcription("quasi_static")
-    guess = quasi_static_guess(problem.track, problem.car, problem.s_nodes, conditions.power_limit_kw,
-                               line_name=line)
+    guess = quasi_static_guess(problem.track, conditions.car(problem.car), problem.s_nodes,
+                               conditions.power_limit_kw, line_name=line)
     x_qs, record, duals_qs = qs.run(conditions, qs.pack(guess), Stage.QUASI_STATIC, warm=False)
     record.start = line
     stages.append(record)

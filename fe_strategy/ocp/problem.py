@@ -65,8 +65,8 @@ class LapProblem:
     def bound_context(self, cond: LapConditions) -> BoundContext:
         """The car, the conditions and the usable lateral range and speed caps at the nodes."""
         half_car = 0.5 * self.car.body.car_width_m
-        n_lo = -self.w_right_nodes + half_car
-        n_hi = self.w_left_nodes - half_car
+        n_lo = -(self.w_right_nodes + cond.width_offset_m) + half_car
+        n_hi = self.w_left_nodes + cond.width_offset_m - half_car
         for ph, mask in zip(self.phases, self.phase_node_masks, strict=True):
             if ph.n_min_m is not None:
                 n_lo[mask] = np.maximum(n_lo[mask], ph.n_min_m)
@@ -104,6 +104,7 @@ class LapProblem:
         failed or declined warm start falls back to the cold chain, unless ``cold_fallback`` is False:
         then it is returned as it ended.  ``any_power_limit``: accept a warm start of another power limit
         (by default one is declined: decisions.md, "Warm starts across power limits")."""
+        conditions.check_track(self.car, self.w_left_nodes, self.w_right_nodes)
         return policy.solve(self, conditions.resolve(self.car), warm_start, cold_fallback=cold_fallback,
                             any_power_limit=any_power_limit)
 

@@ -125,6 +125,8 @@ class LapSolution(LapMetrics):
     quadrature_weights_m: np.ndarray          # integration weights of nodes 1..N-1 over s
     primal: np.ndarray | None = None          # scaled NLP solution (warm starts on the same mesh)
     duals: tuple[np.ndarray, np.ndarray] | None = None
+    # d(lap time)/d(parameter), s per unit, from the multipliers (``ocp.sensitivity``); empty unless solved.
+    sensitivity: dict[str, float] = field(default_factory=dict)
 
     def __getitem__(self, channel: str) -> np.ndarray:
         """A channel by name (``sol["u"]``); an unknown name is a KeyError naming the known ones."""

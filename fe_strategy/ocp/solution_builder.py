@@ -30,12 +30,14 @@ def node_outputs(problem, tr, values: dict, cond: LapConditions) -> dict[str, np
     return {name: np.asarray(val) for name, val in zip(nf.outputs.name_out(), res, strict=True)}
 
 
-def build_solution(problem, tr, xopt, duals, cond: LapConditions, stats: SolveStats) -> LapSolution:
+def build_solution(problem, tr, xopt, duals, cond: LapConditions, stats: SolveStats,
+                   sensitivity: dict[str, float] | None = None) -> LapSolution:
     values = tr.unpack(xopt)
     out = node_outputs(problem, tr, values, cond)
     nf = tr.node_functions
-    mass_kg = problem.car.body.mass_kg
-    eta = problem.car.driveline.powertrain_efficiency
+    car = cond.car(problem.car)
+    mass_kg = car.body.mass_kg
+    eta = car.driveline.powertrain_efficiency
     p_rear, p_front = out["power_motor_rear"].ravel(), out["power_motor_front"].ravel()
     xs, ys = problem.track.to_xy(problem.s_nodes, values["n"])
     sf = out["sf"].ravel()
@@ -60,4 +62,5 @@ def build_solution(problem, tr, xopt, duals, cond: LapConditions, stats: SolveSt
         "pedal_overlap": -values["torque_drive"] * (values["torque_brake"] + values["torque_regen"]),
     }
     return LapSolution(stats=stats, channels=channels, conditions=asdict(cond),
-                       quadrature_weights_m=problem.grid.quadrature_weights_m, primal=xopt, duals=duals)
+                       quadrature_weights_m=problem.grid.quadrature_weights_m, primal=xopt, duals=duals,
+                       sensitivity=dict(sensitivity or {}))

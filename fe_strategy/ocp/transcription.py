@@ -2,8 +2,9 @@
 
 Variables (scaled, in the order of ``fe_strategy.ocp.variables``): states X (nx x N nodes), input rates
 W (nw x K d collocation points), algebraic Z (nz x K d).  Parameters: the conditions' NLP parameters
-(``conditions.PARAMETERS``) and the pedal-overlap penalty weight.  The NLP is built once and re-solved
-with new parameter values and bounds.
+(``conditions.PARAMETERS``), the pedal-overlap penalty weight, and the circuit (curvature and interval
+length at each collocation point).  The NLP is built once and re-solved with new parameter values and
+bounds; its compiled code depends on the car, the mesh size and the degree, not on the circuit.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 
 from fe_strategy.model.tyre import peak_normalised_slip
 from fe_strategy.ocp import codegen, variables
+from fe_strategy.ocp.collocation import radau_scheme
 from fe_strategy.ocp.conditions import PARAMETERS, LapConditions
 from fe_strategy.ocp.dynamics import POWER_SCALE_W, NodeFunctions, build_node_functions
 from fe_strategy.ocp.ipopt import STOP, USER_STOP, SolverOptions, base_options
@@ -52,12 +54,14 @@ class Transcription:
         Ws = ca.MX.sym("W", self.n_controls, Kd)   # one rate per collocation point (decisions.md)
         Zs = ca.MX.sym("Z", self.n_algebraic, Kd)
         P = ca.MX.sym("P", len(PARAMETERS))
-        # Track data are constants of this NLP (the compiled library is cached per circuit and mesh).
-        curv = ca.DM(problem.curvature_nodes[1:]).T
-        h = ca.DM(grid.collocation_widths_m).T
         # The overlap penalty weight is a parameter too, so a solve can be repeated with a larger one.
         rho = ca.MX.sym("overlap_penalty")
-        p_all = ca.vertcat(P, rho)
+        # The circuit is a parameter as well (curvature and interval length at each collocation point):
+        # one compiled NLP per (car, mesh size, degree) serves every circuit (decisions.md, "Track as NLP
+        # parameters").
+        curv = ca.MX.sym("curvature", 1, Kd)
+        h = ca.MX.sym("interval_m", 1, Kd)
+        p_all = ca.vertcat(P, rho, curv.T, h.T)
         mapped = nf.rhs.map(Kd, "serial")
         F, G, SF, OV = mapped(Xs[:, 1:], Ws, Zs, ca.repmat(P, 1, Kd), curv)
         colloc = ca.mtimes(Xs, problem.diff_matrix) - F * ca.repmat(h, self.n_states, 1)
@@ -65,8 +69,8 @@ class Transcription:
         periodic = Xs[periodic_rows, N - 1] - Xs[periodic_rows, 0]
         # Cost (eq. 53): lap time = integral of S_f ds by Radau quadrature, plus epsilon u_dot' W u_dot
         # with the rates scaled to order one (W = identity in scaled units), per metre of lap.
-        quad_m = ca.DM(grid.quadrature_weights_m).T
-        length_m = float(np.sum(grid.quadrature_weights_m))
+        quad_m = h * ca.DM(np.tile(radau_scheme(grid.degree).weights, self.n_intervals)).T
+        length_m = ca.sum2(quad_m)
         lap_time = ca.sum2(quad_m * SF)
         reg = ca.sum2(quad_m * ca.sum1(Ws * Ws)) / length_m
         overlap = ca.sum2(quad_m * OV) / length_m
@@ -74,6 +78,8 @@ class Transcription:
         # Last row: the lap time itself, bounded only when a lap-time requirement is given.
         g = ca.vertcat(ca.vec(colloc), ca.vec(G), periodic, lap_time / TIME_SCALE_S)
         x = ca.vertcat(ca.vec(Xs), ca.vec(Ws), ca.vec(Zs))
+        self._symbols = (x, p_all, cost, g)
+        self._dl_dp: ca.Function | None = None
         self.n_x, self.n_g = x.numel(), g.numel()
         self.n_colloc, self.n_periodic = colloc.numel(), periodic.numel()
         opts = {**base_options(options), **options.extra}
@@ -88,8 +94,22 @@ class Transcription:
         self.build_s = time.perf_counter() - t0
 
     def parameters(self, cond: LapConditions, overlap_penalty: float | None = None) -> np.ndarray:
+        """The NLP's parameter vector: the conditions', the overlap weight, the circuit at the points."""
         rho = OVERLAP_PENALTY if overlap_penalty is None else overlap_penalty
-        return np.concatenate([cond.params(self.problem.car), [rho]])
+        pb = self.problem
+        return np.concatenate([cond.params(pb.car), [rho], pb.curvature_nodes[1:], pb.grid.collocation_widths_m])
+
+    def lagrangian_gradient_p(self, cond: LapConditions, xopt: np.ndarray, lam_g: np.ndarray) -> np.ndarray:
+        """d(f + lam_g' g)/dp of the conditions' parameters at a solution: by the envelope theorem the
+        derivative of the optimal cost (lap time / TIME_SCALE_S) with respect to each (``PARAMETERS``).
+        Evaluated by CasADi's virtual machine: one reverse sweep, nothing compiled.  The overlap weight does
+        not enter these derivatives (it multiplies no term that depends on them)."""
+        if self._dl_dp is None:
+            x, p_all, cost, g = self._symbols
+            lam = ca.MX.sym("lam_g", g.numel())
+            grad = ca.gradient(cost + ca.dot(lam, g), p_all)[:len(PARAMETERS)]
+            self._dl_dp = ca.Function("dL_dp", [x, p_all, lam], [grad])
+        return np.asarray(self._dl_dp(xopt, self.parameters(cond), lam_g)).ravel()
 
     # ---- bounds -------------------------------------------------------------------------------
     def variable_bounds(self, cond: LapConditions) -> tuple[np.ndarray, np.ndarray]:

@@ -28,11 +28,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
 
 from fe_strategy.data.cars import Car, load_car
 from fe_strategy.data.track import Track, load_track
-from fe_strategy.errors import OptionError, SpecError, UserError
+from fe_strategy.errors import ConditionsError, OptionError, SpecError, UserError
 from fe_strategy.ocp.conditions import (
     CONDITION_FIELDS,
     CONDITION_INFO,
@@ -470,6 +471,8 @@ def resolve_study(spec: StudySpec, path: str | Path | None = None, mesh_interval
             raise SpecError(f"{shown}: phases[{i}].s_end_m = {ph.s_end_m:g}: beyond the lap; allowed: at most the "
                             f"lap length {length:.1f} m of {track.name}")
 
+    track_s = np.linspace(0.0, length, 2000, endpoint=False)
+    track_w_left, track_w_right = track.w_left(track_s), track.w_right(track_s)
     cars: dict[str, tuple[Any, str]] = {}
 
     def car_for(ref_text: str, where: str):
@@ -484,6 +487,10 @@ def resolve_study(spec: StudySpec, path: str | Path | None = None, mesh_interval
         where = f"case {case_id!r}"
         car, car_ref = car_for(given.get("car") or spec.car, f"{where}: car")
         conditions = LapConditions(**{k: v for k, v in given.items() if k != "car"}).resolve(car)
+        try:
+            conditions.check_track(car, track_w_left, track_w_right)
+        except ConditionsError as exc:
+            raise SpecError(f"{shown}: {where}: {exc}") from None
         ordered = {**conditions.case_fields(), "car": car.name}
         phases = []
         for i, ph in enumerate(spec.phases):

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from fe_strategy.errors import UserError
+from fe_strategy.ocp.sensitivity import BY_NAME, SENSITIVITY_UNITS
 from fe_strategy.ocp.solution import CHANNELS, RENAMED_CHANNELS, LapSolution, SolveStats, start_spread_s
 from fe_strategy.version import __version__
 
@@ -182,6 +183,7 @@ class CaseSummary:
     has_trajectory: bool = False
     resolves: list = field(default_factory=list)   # re-solves that replaced the lap: kind, from, before_s, after_s
     starts: list = field(default_factory=list)     # the cold starts' outcomes: line, status, lap_time_s
+    sensitivity: dict = field(default_factory=dict)  # d(lap time)/d(parameter), s per unit (ocp.sensitivity)
 
     @property
     def start_spread_s(self) -> float | None:
@@ -215,8 +217,17 @@ class CaseSummary:
         out["resolves"] = list(self.resolves)
         out["cold_starts"] = list(self.starts)
         out["start_spread_s"] = _num(self.start_spread_s)
+        if ok:
+            out["sensitivity"] = {name: {"value": _num(value), "unit": SENSITIVITY_UNITS.get(name, "")}
+                                  for name, value in self.sensitivity.items()}
         out.update(self.case_fields())
         return out
+
+    def sensitivity_rows(self) -> list[tuple[str, float, str, float, str]]:
+        """(name, s per unit, unit, s per typical change, the change in words), largest effect first."""
+        rows = [(name, value, SENSITIVITY_UNITS.get(name, ""), value * BY_NAME[name].typical_change,
+                 BY_NAME[name].typical_text) for name, value in self.sensitivity.items() if name in BY_NAME]
+        return sorted(rows, key=lambda r: -abs(r[3]))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -294,8 +305,9 @@ def _summary_from_group(group, case_id: str) -> CaseSummary:
     try:
         resolves = json.loads(_attr(group, "resolves_json", "[]") or "[]")
         starts = json.loads(_attr(group, "starts_json", "[]") or "[]")
+        sensitivity = json.loads(_attr(group, "sensitivity_json", "{}") or "{}")
     except json.JSONDecodeError:
-        resolves, starts = [], []
+        resolves, starts, sensitivity = [], [], {}
     return CaseSummary(
         case_id=case_id, status=str(_attr(group, "status", "failed")), message=str(_attr(group, "message", "")),
         **{k: float(_attr(group, k, float("nan"))) for k in HEADLINE},
@@ -303,7 +315,8 @@ def _summary_from_group(group, case_id: str) -> CaseSummary:
         iterations=int(_attr(group, "iterations", 0)), n_variables=int(_attr(group, "n_variables", 0)),
         spec=spec, spec_hash=str(_attr(group, "spec_hash", "")), problem_hash=str(_attr(group, "problem_hash", "")),
         ipopt_status=str(_attr(group, "ipopt_status", "")), warm_start_from=str(_attr(group, "warm_start_from", "")),
-        index=int(_attr(group, "index", 0)), has_trajectory="s" in group, resolves=resolves, starts=starts)
+        index=int(_attr(group, "index", 0)), has_trajectory="s" in group, resolves=resolves, starts=starts,
+        sensitivity=sensitivity)
 
 
 def case_ids(path: str | Path) -> list[str]:
@@ -367,7 +380,8 @@ def load_solution(path: str | Path, case_id: str):
     stats = SolveStats(status=summ.status, ipopt_status=summ.ipopt_status, message=summ.message,
                        iterations=summ.iterations, solve_time_s=summ.solve_time_s, n_variables=summ.n_variables,
                        n_constraints=n_constraints, stages=stages, starts=summ.starts, **times)
-    return LapSolution(stats=stats, channels=channels, conditions=conditions, quadrature_weights_m=weights)
+    return LapSolution(stats=stats, channels=channels, conditions=conditions, quadrature_weights_m=weights,
+                       sensitivity=dict(summ.sensitivity))
 
 
 def _weights_fallback(s: np.ndarray) -> np.ndarray:
@@ -469,6 +483,7 @@ def write_case(path: str | Path, case_id: str, *, spec: dict, spec_hash: str, pr
             "warm_start_from": warm_start_from or "",
             "resolves_json": json.dumps(resolves or [], default=str),
             "starts_json": json.dumps(getattr(stats, "starts", []) or [], default=str),
+            "sensitivity_json": json.dumps(getattr(solution, "sensitivity", {}) if ok else {}),
             "package_version": __version__, "model_version": MODEL_VERSION,
             "written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }

@@ -30,6 +30,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from fe_strategy.errors import UserError
 
 CARS_DIR = Path(__file__).resolve().parent
+# The source of a value the car file leaves to the schema's default.
+DEFAULT_SOURCE = "default of the car schema (not in the car file)"
 
 
 def _p(unit: str, doc: str, **kw) -> Any:
@@ -173,6 +175,8 @@ class Battery(_Section):
                                 ge=0)
     coolant_cp_jkgk: float = _p("J/(kg K)", "C_c, coolant specific heat (sec. 2.3, Table A1)", ge=0)
     usable_energy_kwh: float = _p("kWh", "race energy allowed out of the RESS", gt=0)
+    resistance_scale: float = _p("-", "multiplier on the pack resistance R(SOC) of the battery curves "
+                                 "(sec. 4.3.3)", gt=0, default=1.0)
     entropic_curve: float = _p("-", "which dU/dT column: 0 = cell_dUdT_V_per_K (paper sign pattern), "
                                "1 = cell_dUdT_LGM50_ORegan2022_V_per_K (measured LG M50)", ge=0, le=1)
 
@@ -243,7 +247,7 @@ class Car(BaseModel):
                 if f == "sources":
                     continue
                 out[f"{s}.{f}"] = {"value": float(getattr(sec, f)), "unit": sec.unit(f),
-                                   "source": sec.sources.get(f, "")}
+                                   "source": sec.sources.get(f) or DEFAULT_SOURCE}
         return out
 
     def with_overrides(self, overrides: dict[str, float], source: str = "override") -> Car:
@@ -252,7 +256,7 @@ class Car(BaseModel):
         data["path"] = self.path
         for s in self.SECTIONS:
             sec = getattr(self, s)
-            data[s] = {f: {"value": getattr(sec, f), "source": sec.sources.get(f, "")}
+            data[s] = {f: {"value": getattr(sec, f), "source": sec.sources.get(f) or DEFAULT_SOURCE}
                        for f in type(sec).model_fields if f != "sources"}
         for name, val in overrides.items():
             try:

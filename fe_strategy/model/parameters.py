@@ -1,0 +1,98 @@
+"""The car's correlation parameters: values a solve may change without rebuilding the model.
+
+Each is a number the model's expressions read from the car (mass, friction level, downforce, drag,
+rolling resistance, driveline efficiency, battery resistance and cooling scales).  ``apply`` writes
+values into a copy of the car, numbers or CasADi symbols alike, so the same physics functions build
+the NLP with these values as parameters; ``fitted_car`` writes fitted numbers into a car file's own
+fields with their source.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from fe_strategy.data.cars import Car
+
+_MU_FIELDS = ("mu_x_max1", "mu_x_max2", "mu_y_max1", "mu_y_max2")
+
+
+@dataclass(frozen=True)
+class ModelParameter:
+    """One correlation parameter: how to read it from a car and write it into one."""
+
+    name: str
+    unit: str
+    doc: str
+    base: Callable[[Car], float]            # the car's own value
+    fields: Callable[[Car, object], dict]   # {"section.field": new value} for a value (number or symbol)
+
+
+def _section_copy(section, updates: dict):
+    # model_copy does not validate: a CasADi symbol may stand where a float is declared.
+    return section.model_copy(update=updates)
+
+
+def _mu_fields(car: Car, scale) -> dict:
+    return {f"{axle}.{f}": scale * getattr(getattr(car, axle), f)
+            for axle in ("tyre_front", "tyre_rear") for f in _MU_FIELDS}
+
+
+MODEL_PARAMETERS: tuple[ModelParameter, ...] = (
+    ModelParameter("mass_kg", "kg", "total vehicle mass incl. driver, M (eq. 8-9, 37)",
+                   lambda car: car.body.mass_kg, lambda car, v: {"body.mass_kg": v}),
+    ModelParameter("mu_scale", "-", "factor on every peak tyre friction coefficient (Table 2, eq. 21-22)",
+                   lambda car: 1.0, _mu_fields),
+    ModelParameter("lift_area_m2", "m^2", "downforce area C_l A (eq. 41)",
+                   lambda car: car.aero.lift_coefficient * car.aero.frontal_area_m2,
+                   lambda car, v: {"aero.lift_coefficient": v / car.aero.frontal_area_m2}),
+    ModelParameter("drag_area_m2", "m^2", "drag area C_d A (eq. 42)",
+                   lambda car: car.aero.drag_coefficient * car.aero.frontal_area_m2,
+                   lambda car, v: {"aero.drag_coefficient": v / car.aero.frontal_area_m2}),
+    ModelParameter("rolling_resistance", "-", "rolling resistance force / normal load",
+                   lambda car: car.aero.rolling_resistance_coeff,
+                   lambda car, v: {"aero.rolling_resistance_coeff": v}),
+    ModelParameter("driveline_efficiency", "-", "motor shaft power / RESS power when driving",
+                   lambda car: car.driveline.powertrain_efficiency,
+                   lambda car, v: {"driveline.powertrain_efficiency": v}),
+)
+BY_NAME: dict[str, ModelParameter] = {p.name: p for p in MODEL_PARAMETERS}
+NAMES: tuple[str, ...] = tuple(BY_NAME)
+
+#: The battery's scales, which the model takes as arguments rather than from the car; their car fields.
+BATTERY_SCALE_FIELDS = {"resistance_scale": "battery.resistance_scale", "cooling_scale": "cooling.cooling_scale"}
+
+
+def base_values(car: Car) -> dict[str, float]:
+    """The car's value of every correlation parameter (and of the two battery scales)."""
+    out = {p.name: float(p.base(car)) for p in MODEL_PARAMETERS}
+    out["resistance_scale"] = float(car.battery.resistance_scale)
+    out["cooling_scale"] = float(car.cooling.cooling_scale)
+    return out
+
+
+def _field_updates(car: Car, values: dict) -> dict[str, object]:
+    updates: dict[str, object] = {}
+    for name, value in values.items():
+        if name in BATTERY_SCALE_FIELDS:
+            updates[BATTERY_SCALE_FIELDS[name]] = value
+        elif name in BY_NAME:
+            updates.update(BY_NAME[name].fields(car, value))
+        else:
+            raise KeyError(f"{name!r} is not a model parameter; known: {', '.join((*NAMES, *BATTERY_SCALE_FIELDS))}")
+    return updates
+
+
+def apply(car: Car, values: dict) -> Car:
+    """A copy of ``car`` with these parameter values (floats or CasADi symbols), unvalidated."""
+    by_section: dict[str, dict] = {}
+    for key, value in _field_updates(car, values).items():
+        section, field = key.split(".")
+        by_section.setdefault(section, {})[field] = value
+    return car.model_copy(update={s: _section_copy(getattr(car, s), u) for s, u in by_section.items()})
+
+
+def fitted_car(car: Car, values: dict[str, float], source: str) -> Car:
+    """A validated car with fitted values written into its own fields, each with ``source``."""
+    updates = {k: float(v) for k, v in _field_updates(car, values).items()}
+    return car.with_overrides(updates, source=source)
