@@ -75,8 +75,9 @@ def table(lines: list[dict]) -> str:
     rows = []
     for r in lines:
         stages = " + ".join(f"{s['stage']} {s['iterations']}" for s in r["cold_stages"])
-        rows.append(f"| {r['track']} | {r['length_m'] / 1000:.3f} | {r['cold_iterations']} ({stages}) | {r['cold_s']} | "
-                    f"{r['warm_iterations']} | {r['warm_s']} | {r['lap_time_s']} | {r['peak_rss_mb']:.0f} |")
+        rows.append(f"| {r['track']} | {r['length_m'] / 1000:.3f} | {r['cold_iterations']} ({stages}) | "
+                    f"{r['cold_s']} | {r['warm_iterations']} | {r['warm_s']} | {r['lap_time_s']} | "
+                    f"{r['peak_rss_mb']:.0f} |")
     first = lines[0] if lines else {}
     return head + "\n" + "\n".join(rows) + f"\n\nMeasured {first.get('date', '?')} at {first.get('commit', '?')}."
 

@@ -23,12 +23,14 @@ from fe_strategy.data.track.io import (
     read_sidecar,
     read_toml,
     sidecar_data_name,
+    write_offset_sidecar,
 )
 from fe_strategy.data.track.model import CORNER_CURVATURE_PER_M, GRID_STEP_M, Corner, Track, find_crossing
 from fe_strategy.data.track.smoothing import fit_closed_curve, project_to_curve, resample_by_arc_length
 from fe_strategy.errors import OptionError, UserError
 
-__all__ = ["CORNER_CURVATURE_PER_M", "Corner", "Track", "TRACKS_DIR", "load_track", "shipped_tracks"]
+__all__ = ["CORNER_CURVATURE_PER_M", "Corner", "Track", "TRACKS_DIR", "load_track", "shipped_tracks", "track_sidecar",
+           "write_offset_sidecar"]
 
 # The shipped circuits are package data: they install with the package (wheel included).
 TRACKS_DIR = Path(__file__).resolve().parents[1] / "circuits"
@@ -73,6 +75,13 @@ def load_track(name_or_path: str | Path, width_m: float | None = None) -> Track:
     if key not in _CACHE:
         _CACHE[key] = _build(sidecar, data, width_m)
     return _CACHE[key]
+
+
+def track_sidecar(name_or_path: str | Path) -> Path | None:
+    """The sidecar TOML a circuit loads from (a shipped name's, a .toml path, or a data file's own); None for a
+    data file without one."""
+    sidecar, _ = _resolve(name_or_path)
+    return sidecar.path if sidecar is not None else None
 
 
 def _resolve(name_or_path: str | Path) -> tuple[Sidecar | None, Path | None]:
@@ -148,6 +157,10 @@ def _build(sidecar: Sidecar | None, data: Path | None, width_m: float | None) ->
     xy, wl, wr, closed_gap = _prepare(trace)
     if width_total is not None:
         wl = wr = np.full(len(xy), 0.5 * width_total)
+    offset = _width_offset_m(sidecar, width_m)
+    if offset:
+        wl, wr = wl + offset, wr + offset
+        width_note = width_note.removesuffix(f" {sidecar.width_status}") + _offset_note(sidecar)
 
     curve = fit_closed_curve(xy)
     if trace.start_xy is not None:
@@ -217,8 +230,23 @@ def _build_analytic(sidecar: Sidecar, width_m: float | None) -> Track:
         raise UserError(f"{sidecar.path}: [width] total_m is required for an analytic circuit")
     length, x, y, psi = clothoid_loop(sidecar.path, sidecar.analytic, GRID_STEP_M)
     note = f"width {width_total:g} m " + ("from --width-m" if width_m is not None else sidecar.width_status)
+    offset = _width_offset_m(sidecar, width_m)
+    if offset:
+        note = f"width {width_total:g} m" + _offset_note(sidecar)
+    half = np.array(0.5 * width_total + offset)
     return Track(name=sidecar.name, title=sidecar.title,
                  source=f"{sidecar.source}; licence {sidecar.licence}; {note}",
-                 length_m=length, x=x, y=y, psi=psi, raw_xy=None, raw_w_left_m=np.array(0.5 * width_total),
-                 raw_w_right_m=np.array(0.5 * width_total), n_points=0, fit_info={"kind": "analytic"},
+                 length_m=length, x=x, y=y, psi=psi, raw_xy=None, raw_w_left_m=half,
+                 raw_w_right_m=half.copy(), n_points=0, fit_info={"kind": "analytic"},
                  origin=str(sidecar.path))
+
+
+def _width_offset_m(sidecar: Sidecar | None, width_m: float | None) -> float:
+    """The sidecar's [width] offset_m, added to both half-widths; --width-m replaces every width, offset too."""
+    if sidecar is None or width_m is not None:
+        return 0.0
+    return sidecar.width_offset_m
+
+
+def _offset_note(sidecar: Sidecar) -> str:
+    return f", offset {sidecar.width_offset_m:+g} m per side ({sidecar.width_status})"

@@ -25,8 +25,11 @@ EARTH_RADIUS_M = 6371008.8
 # Data files a sidecar (or a bare path) may name, by suffix.
 DATA_SUFFIXES = (".csv", ".json", ".geojson")
 
-# How a width was obtained: surveyed, estimated from public knowledge, or exact by construction.
-WIDTH_STATUSES = ("measured", "estimated", "exact")
+# How a width was obtained: surveyed, estimated from public knowledge, exact by construction, or fitted
+# to known laps (``fe-strategy calibrate``).
+WIDTH_STATUSES = ("measured", "estimated", "exact", "calibrated")
+# The fields of a sidecar's [width] table.
+WIDTH_FIELDS = ("total_m", "offset_m", "status", "reason")
 
 # Column names of the TUMFTM centreline format (x, y, right half-width, left half-width).
 TUMFTM_COLUMNS = ("x_m", "y_m", "w_tr_right_m", "w_tr_left_m")
@@ -59,6 +62,7 @@ class Sidecar:
     width_total_m: float | None = None  # total usable width, split equally left/right
     width_status: str | None = None  # one of WIDTH_STATUSES
     width_reason: str | None = None
+    width_offset_m: float = 0.0  # added to both usable half-widths (of the data or of total_m)
     generator: str | None = None  # name of an analytic generator instead of a data file
     analytic: dict = field(default_factory=dict)
 
@@ -67,6 +71,13 @@ def _positive_width(path, fieldname: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
             or value <= 0:
         raise UserError(f"{where(path, fieldname)}: width must be a positive number of metres, got {value!r}")
+    return float(value)
+
+
+def _width_offset(path, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise UserError(f"{where(path, 'width.offset_m')}: must be a number of metres added to both half-widths "
+                        f"(negative narrows), got {value!r}")
     return float(value)
 
 
@@ -134,17 +145,22 @@ def read_sidecar(path: Path) -> Sidecar:
             raise UserError(f"{where(path, 'licence_file')}: licence file '{lf}' not found beside the TOML")
 
     width_total = status = reason = None
+    offset = 0.0
     width = doc.get("width")
     if width is not None:
         if not isinstance(width, dict):
-            raise UserError(f"{where(path, 'width')}: must be a table with total_m, status and reason")
-        extra = sorted(set(width) - {"total_m", "status", "reason"})
-        if extra:
-            raise UserError(f"{where(path, 'width.' + extra[0])}: unknown field; allowed: total_m, status, "
+            raise UserError(f"{where(path, 'width')}: must be a table with total_m (or offset_m), status and "
                             "reason")
-        if "total_m" not in width:
-            raise UserError(f"{where(path, 'width.total_m')}: missing (total usable track width in metres)")
-        width_total = _positive_width(path, "width.total_m", width["total_m"])
+        extra = sorted(set(width) - set(WIDTH_FIELDS))
+        if extra:
+            raise UserError(f"{where(path, 'width.' + extra[0])}: unknown field; allowed: {', '.join(WIDTH_FIELDS)}")
+        if "total_m" not in width and "offset_m" not in width:
+            raise UserError(f"{where(path, 'width.total_m')}: missing (total usable track width in metres; or "
+                            "offset_m alone for data with their own widths)")
+        if "total_m" in width:
+            width_total = _positive_width(path, "width.total_m", width["total_m"])
+        if "offset_m" in width:
+            offset = _width_offset(path, width["offset_m"])
         status = width.get("status", "estimated")
         if status not in WIDTH_STATUSES:
             raise UserError(f"{where(path, 'width.status')}: '{status}' is not allowed; use one of "
@@ -158,7 +174,8 @@ def read_sidecar(path: Path) -> Sidecar:
         raise UserError(f"{where(path, 'analytic')}: must be a table of generator parameters")
     return Sidecar(path=path, name=name, title=title, source=source, licence=licence, data=data,
                    licence_file=licence_file, width_total_m=width_total, width_status=status,
-                   width_reason=reason.strip() if reason else None, generator=generator, analytic=analytic)
+                   width_reason=reason.strip() if reason else None, width_offset_m=offset, generator=generator,
+                   analytic=analytic)
 
 
 def read_data(path: Path) -> RawTrace:
@@ -342,3 +359,40 @@ def _read_geojson(path: Path, doc: dict) -> RawTrace:
     if arr.ndim != 2 or len(arr) == 0:
         raise UserError(f"{where(path, 'coordinates')}: empty LineString")
     return RawTrace(path=path, xy=_project(path, arr[:, 1], arr[:, 0]), kind="gps")
+
+
+def _path_from(target_dir: Path, file: Path) -> str:
+    """``file`` relative to ``target_dir`` when it is below it, else absolute (a sidecar names its files so)."""
+    try:
+        return file.resolve().relative_to(target_dir.resolve()).as_posix()
+    except ValueError:
+        return str(file.resolve())
+
+
+def write_offset_sidecar(source: Path, target: Path, offset_m: float, reason: str) -> Path:
+    """Write a copy of the sidecar ``source`` at ``target`` whose [width] adds ``offset_m`` to both half-widths.
+
+    The copy names the same data (and licence) file, by a path relative to the new sidecar's folder or an
+    absolute one; an offset the source already has is added to (the calibration solved on top of it).  The
+    width becomes ``status = "calibrated"`` with ``reason`` (the previous width's reason kept after it)."""
+    from fe_strategy.data.toml_writer import dumps
+
+    source, target = Path(source), Path(target)
+    sidecar = read_sidecar(source)
+    doc = {k: v for k, v in read_toml(source).items() if k != "name"}  # the new file's name is its own stem
+    if sidecar.data is not None:
+        doc["data"] = _path_from(target.parent, sidecar.data)
+    if sidecar.licence_file is not None:
+        doc["licence_file"] = _path_from(target.parent, sidecar.licence_file)
+    width = dict(doc.get("width") or {})
+    before = f"{sidecar.width_status or 'given'}: {sidecar.width_reason}" if sidecar.width_reason else ""
+    width["offset_m"] = float(sidecar.width_offset_m + offset_m)
+    width["status"] = "calibrated"
+    width["reason"] = reason + (f"; the width before the offset ({before})" if before else "")
+    # The width table goes last so that every plain key of the document stays above the tables.
+    doc = {**{k: v for k, v in doc.items() if k != "width"}, "width": width}
+    target.parent.mkdir(parents=True, exist_ok=True)
+    header = f"Written by fe-strategy from {source} with a calibrated width offset (docs/tracks.md)."
+    target.write_text(dumps(doc, header))
+    read_sidecar(target)  # what we wrote must read back
+    return target

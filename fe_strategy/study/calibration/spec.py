@@ -1,0 +1,435 @@
+"""Calibration files: the base (track, car, mesh), the free parameters and the observed laps to fit.
+
+    name = "my_laps"                 # optional: the file name; output results/calibration/<name>.h5
+    track = "test_circuit"
+    car = "gen2"
+    [mesh]
+    intervals = 30
+    [defaults]                       # case fields shared by every observation
+    t_ambient_c = 25.0
+    [[free]]
+    name = "mass_kg"
+    low = 850.0
+    high = 1000.0
+    start = 900.0                    # optional: the car's value
+    prior_sd = 20.0                  # optional: a prior (p - prior) / prior_sd, prior defaults to start
+    [[observations]]
+    id = "race"                      # case fields as in a study's [[cases]] ...
+    power_mode = "race"
+    quantity = "lap_time_s"          # ... a quantity, its value and its standard deviation
+    value = 74.21
+    sd = 0.05
+    source = "logger, session 3"
+    [[held_out]]                     # the same shape: solved at the fit, never fitted
+
+``load_calibration(path)`` validates the file and ``resolve_calibration(spec, path)`` loads the track and
+the car(s) and groups the observations into the cases to solve; every problem is one line naming the
+file and the field (``SpecError``), before anything is solved.  The format is in README.md ("Calibration").
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field, ValidationError, field_validator
+
+from fe_strategy.data.cars import Car, load_car
+from fe_strategy.data.track import Track, load_track
+from fe_strategy.errors import ConditionsError, SpecError, UserError
+from fe_strategy.model.parameters import base_values
+from fe_strategy.ocp.conditions import CONDITION_INFO, LapConditions
+from fe_strategy.ocp.mesh import Mesh
+from fe_strategy.study.spec import (
+    CASE_ID_RE,
+    STUDY_NAME_RE,
+    CaseFields,
+    MeshSpec,
+    _merge,
+    _ref,
+    _Strict,
+    _validation_error,
+)
+
+__all__ = [
+    "FREE_PARAMETERS", "QUANTITIES", "CalibrationSpec", "FreeSpec", "ObservationSpec", "ResolvedCalibration",
+    "load_calibration", "parse_calibration", "resolve_calibration",
+]
+
+#: The parameters a calibration may fit (each a case condition of ``LapConditions``).
+FREE_PARAMETERS = ("mass_kg", "mu_scale", "lift_area_m2", "drag_area_m2", "width_offset_m", "rolling_resistance",
+                   "driveline_efficiency", "resistance_scale", "cooling_scale")
+#: A property of the track: it applies to every observation, whatever its car.  The others describe the
+#: calibration's car and apply to the observations of that car only (another car keeps its own values).
+TRACK_PARAMETERS = ("width_offset_m",)
+#: What an observation may measure.
+QUANTITIES = ("lap_time_s", "energy_kwh", "delta_t_k", "sector_time_s")
+DEFAULT_MAX_EVALUATIONS = 60
+# Points on which a width offset's bound is checked against the car's width.
+WIDTH_CHECK_POINTS = 2000
+
+
+def _allowed(text: str) -> dict:
+    return {"allowed": text}
+
+
+class FreeSpec(_Strict):
+    name: Literal[FREE_PARAMETERS] = Field(json_schema_extra=_allowed(", ".join(FREE_PARAMETERS)))
+    low: float = Field(json_schema_extra=_allowed("a number below high, within what the parameter allows"))
+    high: float = Field(json_schema_extra=_allowed("a number above low, within what the parameter allows"))
+    start: float | None = Field(default=None, json_schema_extra=_allowed("a number in [low, high] (default: the "
+                                                                         "car's value)"))
+    prior: float | None = Field(default=None, json_schema_extra=_allowed("a number in [low, high] (default: "
+                                                                         "start); needs prior_sd"))
+    prior_sd: float | None = Field(default=None, gt=0, json_schema_extra=_allowed("a number > 0, in the "
+                                                                                  "parameter's unit"))
+
+
+class ObservationSpec(CaseFields):
+    id: str = Field(json_schema_extra=_allowed("1-64 letters, digits, '_', '.', '+', '-', starting with a letter "
+                                               "or digit, unique among observations and held_out"))
+    quantity: Literal[QUANTITIES] = Field(json_schema_extra=_allowed(", ".join(QUANTITIES)))
+    value: float = Field(json_schema_extra=_allowed("the observed number, in the quantity's unit"))
+    sd: float = Field(gt=0, json_schema_extra=_allowed("its standard deviation, a number > 0 in the quantity's "
+                                                       "unit"))
+    sector: list[float] | None = Field(default=None, min_length=2, max_length=2, json_schema_extra=_allowed(
+        "[s_start_m, s_end_m] along the centreline, 0 <= s_start_m < s_end_m <= the lap length (sector_time_s "
+        "only)"))
+    source: str = Field(default="", json_schema_extra=_allowed("text: where the number comes from"))
+
+    @field_validator("id")
+    @classmethod
+    def _id_shape(cls, value: str) -> str:
+        if not CASE_ID_RE.match(value):
+            raise ValueError("not a valid observation id")
+        return value
+
+
+class CalibrationSpec(_Strict):
+    name: str = Field(json_schema_extra=_allowed("1-64 letters, digits, '_', '.', '+', '-'"))
+    description: str = Field(default="", json_schema_extra=_allowed("text"))
+    track: str = Field(min_length=1, json_schema_extra=_allowed("a shipped circuit name or a path to a track file"))
+    car: str = Field(min_length=1, json_schema_extra=_allowed("a shipped car name or a path to a car .toml"))
+    fitted_car: str | None = Field(default=None, min_length=1, json_schema_extra=_allowed(
+        "a path for the fitted car file (default: <name>-car.toml beside the output)"))
+    fitted_track: str | None = Field(default=None, min_length=1, json_schema_extra=_allowed(
+        "a path for the calibrated track sidecar (default: <name>-track.toml beside the output)"))
+    max_evaluations: int = Field(default=DEFAULT_MAX_EVALUATIONS, ge=1, le=10000, json_schema_extra=_allowed(
+        "a whole number in [1, 10000]: evaluations of the residuals (each solves every observed case)"))
+    mesh: MeshSpec = Field(default_factory=MeshSpec, json_schema_extra=_allowed("a table [mesh]"))
+    defaults: CaseFields = Field(default_factory=CaseFields, json_schema_extra=_allowed("a table [defaults]"))
+    free: list[FreeSpec] = Field(min_length=1, json_schema_extra=_allowed("an array of tables [[free]], one or "
+                                                                          "more"))
+    observations: list[ObservationSpec] = Field(min_length=1, json_schema_extra=_allowed(
+        "an array of tables [[observations]], one or more"))
+    held_out: list[ObservationSpec] = Field(default_factory=list, json_schema_extra=_allowed(
+        "an array of tables [[held_out]]"))
+
+    @field_validator("name")
+    @classmethod
+    def _name_shape(cls, value: str) -> str:
+        if not STUDY_NAME_RE.match(value):
+            raise ValueError("not a valid calibration name")
+        return value
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Reading and validating the file (nothing here needs the track or the car)
+
+
+def load_calibration(path: str | Path) -> CalibrationSpec:
+    """Read and validate a calibration TOML file (one-line SpecError on any problem)."""
+    path = Path(path)
+    if not path.exists():
+        raise SpecError(f"{path}: calibration file not found")
+    if path.is_dir():
+        raise SpecError(f"{path}: is a directory; give a calibration .toml file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{path}: not valid TOML ({exc})") from None
+    return parse_calibration(data, path)
+
+
+_LABELLED = {"observations": "id", "held_out": "id", "free": "name"}
+
+
+def _where(table: str, index: int, label: str) -> str:
+    return f"{table}[{index}] ({_LABELLED[table]} {label!r})"
+
+
+def parse_calibration(data: dict, path: str | Path = "<calibration>") -> CalibrationSpec:
+    """Validate a calibration given as a dict (the parsed TOML)."""
+    data = dict(data)
+    if "name" not in data and isinstance(path, Path):
+        data["name"] = path.stem
+    try:
+        spec = CalibrationSpec.model_validate(data)
+    except ValidationError as exc:
+        loc = exc.errors()[0]["loc"]
+        if len(loc) >= 3 and loc[0] in _LABELLED and isinstance(loc[1], int) and loc[2] != _LABELLED[loc[0]]:
+            try:
+                where = _where(loc[0], loc[1], data[loc[0]][loc[1]][_LABELLED[loc[0]]])
+            except (KeyError, IndexError, TypeError):
+                where = f"{loc[0]}[{loc[1]}]"
+            raise _validation_error(path, exc, CalibrationSpec, where, loc_start=2) from None
+        raise _validation_error(path, exc, CalibrationSpec) from None
+    _check_free(spec, path)
+    _check_observations(spec, path)
+    return spec
+
+
+def _check_free(spec: CalibrationSpec, path) -> None:
+    seen: dict[str, int] = {}
+    for i, p in enumerate(spec.free):
+        where = f"{path}: {_where('free', i, p.name)}"
+        if p.name in seen:
+            raise SpecError(f"{where}: name: {p.name} is free twice (free[{seen[p.name]}] and free[{i}]); give each "
+                            "parameter once")
+        seen[p.name] = i
+        info = CONDITION_INFO[p.name]
+        for bound in ("low", "high"):
+            value = getattr(p, bound)
+            below = info.low is not None and (value <= info.low if info.low_open else value < info.low)
+            if below or (info.high is not None and value > info.high):
+                raise SpecError(f"{where}: {bound} = {value:g}: outside what {p.name} allows; allowed: {info.allowed}")
+        if not p.low < p.high:
+            raise SpecError(f"{where}: low = {p.low:g} is not below high = {p.high:g}; give low < high")
+        for key in ("start", "prior"):
+            value = getattr(p, key)
+            if value is not None and not p.low <= value <= p.high:
+                raise SpecError(f"{where}: {key} = {value:g}: outside its bounds [{p.low:g}, {p.high:g}]; allowed: a "
+                                "number in [low, high]")
+        if p.prior is not None and p.prior_sd is None:
+            raise SpecError(f"{where}: prior = {p.prior:g} without prior_sd; give prior_sd (the prior's standard "
+                            "deviation) or remove prior")
+
+
+def _check_observations(spec: CalibrationSpec, path) -> None:
+    free = {p.name for p in spec.free}
+    given_defaults = spec.defaults.model_dump(exclude_unset=True)
+    for name in sorted(free & set(given_defaults)):
+        raise SpecError(f"{path}: defaults: {name}: is a free parameter of this calibration; remove it here (the "
+                        "fit sets it)")
+    if spec.defaults.power_mode is not None and spec.defaults.power_limit_kw is not None:
+        raise SpecError(f"{path}: defaults: power_mode and power_limit_kw both given; give one of them")
+    ids: dict[str, str] = {}
+    for table in ("observations", "held_out"):
+        for i, obs in enumerate(getattr(spec, table)):
+            where = f"{path}: {_where(table, i, obs.id)}"
+            if obs.id in ids:
+                raise SpecError(f"{path}: {table}[{i}].id = {obs.id!r}: already used by {ids[obs.id]}; ids must be "
+                                "unique among observations and held_out")
+            ids[obs.id] = f"{table}[{i}]"
+            own = obs.model_dump(exclude_unset=True)
+            for name in sorted(free & set(own)):
+                raise SpecError(f"{where}: {name}: is a free parameter of this calibration; remove it here (the "
+                                "fit sets it)")
+            if obs.power_mode is not None and obs.power_limit_kw is not None:
+                raise SpecError(f"{where}: power_mode and power_limit_kw both given; give one of them")
+            if obs.quantity == "sector_time_s":
+                if obs.sector is None:
+                    raise SpecError(f"{where}: sector: required for quantity sector_time_s; give sector = "
+                                    "[s_start_m, s_end_m]")
+                if not 0.0 <= obs.sector[0] < obs.sector[1]:
+                    raise SpecError(f"{where}: sector = {obs.sector}: needs 0 <= s_start_m < s_end_m")
+            elif obs.sector is not None:
+                raise SpecError(f"{where}: sector: only for quantity sector_time_s (this one is {obs.quantity}); "
+                                "remove it")
+    without_prior = [p.name for p in spec.free if p.prior_sd is None]
+    if len(spec.observations) < len(without_prior):
+        raise SpecError(f"{path}: observations: {len(spec.observations)} for {len(without_prior)} free parameters "
+                        f"without a prior ({', '.join(without_prior)}); give at least as many observations, or a "
+                        "prior_sd")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Resolving: track, cars, mesh, the cases to solve
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A free parameter, resolved: its start and prior are numbers."""
+
+    name: str
+    unit: str
+    low: float
+    high: float
+    start: float
+    prior: float | None
+    prior_sd: float | None
+
+    @property
+    def range(self) -> float:
+        return self.high - self.low
+
+
+@dataclass(frozen=True)
+class Observation:
+    id: str
+    quantity: str
+    value: float
+    sd: float
+    case_id: str                             # the case whose solve gives its model value
+    held_out: bool = False
+    source: str = ""
+    sector: tuple[float, float] | None = None
+
+    @property
+    def unit(self) -> str:
+        return {"lap_time_s": "s", "energy_kwh": "kWh", "delta_t_k": "K", "sector_time_s": "s"}[self.quantity]
+
+    @property
+    def label(self) -> str:
+        if self.sector is None:
+            return self.quantity
+        return f"{self.quantity} [{self.sector[0]:g}, {self.sector[1]:g}] m"
+
+
+@dataclass(frozen=True)
+class CalCase:
+    """One lap to solve: the observations of the same conditions (and car) share it."""
+
+    case_id: str
+    car_key: str                             # which car (and so which LapProblem)
+    fields: dict[str, Any]                   # the given case fields, without the car and the free parameters
+    applies: tuple[str, ...]                 # the free parameters that act on this case
+    held_out: bool                           # only held-out observations use it
+    resolved_fields: dict[str, Any] = field(default_factory=dict)   # for the warm-start distance
+
+    def conditions(self, values: dict[str, float]) -> LapConditions:
+        """The case's conditions with these values of the free parameters."""
+        return LapConditions(**self.fields, **{n: float(values[n]) for n in self.applies})
+
+
+@dataclass
+class ResolvedCalibration:
+    spec: CalibrationSpec
+    path: Path | None
+    track: Track
+    track_ref: str
+    car: Car                                 # the calibration's car: the one the fit writes
+    car_ref: str
+    cars: dict[str, Car]                     # car key -> car (the calibration's is key "")
+    mesh: Mesh
+    parameters: list[Parameter]
+    observations: list[Observation]          # fitted
+    held_out: list[Observation]
+    cases: list[CalCase]
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    @property
+    def fitted_cases(self) -> list[CalCase]:
+        return [c for c in self.cases if not c.held_out]
+
+    @property
+    def held_out_cases(self) -> list[CalCase]:
+        return [c for c in self.cases if c.held_out]
+
+    @property
+    def file_label(self) -> str:
+        return self.path.name if self.path is not None else f"{self.name}.toml"
+
+
+def _load(kind: str, ref: str, shown, loader):
+    try:
+        return loader(ref)
+    except UserError as exc:
+        raise SpecError(f"{shown}: {kind}: {exc}") from None
+
+
+def _parameters(spec: CalibrationSpec, car: Car, track: Track, shown) -> list[Parameter]:
+    car_values = base_values(car)
+    out = []
+    for i, p in enumerate(spec.free):
+        where = f"{shown}: {_where('free', i, p.name)}"
+        start = p.start
+        if start is None:
+            start = car_values.get(p.name, getattr(LapConditions(), p.name))  # width_offset_m: 0
+            if not p.low <= start <= p.high:
+                raise SpecError(f"{where}: start: not given, and the car's value {start:g} is outside the bounds "
+                                f"[{p.low:g}, {p.high:g}]; give start")
+        if p.name == "width_offset_m":
+            _check_width_bound(p.low, car, track, f"{where}: low")
+        prior = p.prior if p.prior is not None else (start if p.prior_sd is not None else None)
+        out.append(Parameter(p.name, CONDITION_INFO[p.name].unit, float(p.low), float(p.high), float(start),
+                             None if prior is None else float(prior), p.prior_sd))
+    return out
+
+
+def _check_width_bound(offset_m: float, car: Car, track: Track, where: str) -> None:
+    s = np.linspace(0.0, float(track.length_m), WIDTH_CHECK_POINTS, endpoint=False)
+    try:
+        LapConditions(width_offset_m=offset_m).check_track(car, track.w_left(s), track.w_right(s))
+    except ConditionsError as exc:
+        raise SpecError(f"{where} = {offset_m:g}: leaves the track narrower than the car; allowed: {exc.allowed}"
+                        ) from None
+
+
+def _case_key(conditions: LapConditions, car_key: str) -> tuple:
+    return (car_key, tuple(sorted(conditions.case_fields().items(), key=lambda kv: kv[0])))
+
+
+def resolve_calibration(spec: CalibrationSpec, path: str | Path | None = None) -> ResolvedCalibration:
+    """Load the track and the car(s), build the mesh, and group the observations into cases (one lap each)."""
+    path = Path(path) if path is not None else None
+    shown = path if path is not None else "<calibration>"
+    base = path.parent if path is not None else None
+    track_ref = _ref(spec.track, base)
+    track = _load("track", track_ref, shown, load_track)
+    car_ref = _ref(spec.car, base)
+    car = _load("car", car_ref, shown, load_car)
+    mesh = Mesh(**spec.mesh.model_dump(exclude_none=True))
+    parameters = _parameters(spec, car, track, shown)
+    free = [p.name for p in parameters]
+    cars: dict[str, Car] = {"": car}
+    refs: dict[str, str] = {car_ref: ""}
+    defaults = spec.defaults.model_dump(exclude_unset=True)
+    length = float(track.length_m)
+
+    cases: dict[tuple, CalCase] = {}
+    fitted_keys: dict[tuple, tuple[str, str]] = {}   # (case key, quantity, sector) -> observation where
+    observations: dict[str, list[Observation]] = {"observations": [], "held_out": []}
+    for table in ("observations", "held_out"):
+        for i, obs in enumerate(getattr(spec, table)):
+            where = f"{shown}: {_where(table, i, obs.id)}"
+            own = obs.model_dump(exclude_unset=True)
+            for key in ("id", "quantity", "value", "sd", "sector", "source"):
+                own.pop(key, None)
+            given = _merge(defaults, own)
+            ref = _ref(given.pop("car", None) or spec.car, base)
+            if ref not in refs:
+                refs[ref] = ref
+                cars[ref] = _load("car", ref, f"{where}", load_car)
+            car_key = refs[ref]
+            applies = tuple(n for n in free if car_key == "" or n in TRACK_PARAMETERS)
+            try:
+                resolved = LapConditions(**given).resolve(cars[car_key])
+            except ConditionsError as exc:
+                raise SpecError(f"{where}: {exc}") from None
+            if obs.sector is not None and obs.sector[1] > length + 1e-6:
+                raise SpecError(f"{where}: sector = {obs.sector}: beyond the lap; allowed: s_end_m at most the lap "
+                                f"length {length:.1f} m of {track.name}")
+            key = _case_key(resolved, car_key)
+            what = (key, obs.quantity, tuple(obs.sector) if obs.sector else None)
+            if table == "held_out" and what in fitted_keys:
+                raise SpecError(f"{where}: the same case fields and quantity as {fitted_keys[what]}, which is "
+                                "fitted; a held-out observation must differ from every fitted one")
+            if table == "observations":
+                fitted_keys.setdefault(what, f"observations[{i}] (id {obs.id!r})")
+            if key not in cases:  # the observations come first: a held-out one may share a fitted case's lap
+                cases[key] = CalCase(obs.id, car_key, given, applies, held_out=(table == "held_out"),
+                                     resolved_fields={**resolved.case_fields()})
+            observations[table].append(Observation(
+                obs.id, obs.quantity, float(obs.value), float(obs.sd), cases[key].case_id, table == "held_out",
+                obs.source, tuple(obs.sector) if obs.sector else None))
+    return ResolvedCalibration(spec, path, track, track_ref, car, car_ref, cars, mesh, parameters,
+                               observations["observations"], observations["held_out"], list(cases.values()))

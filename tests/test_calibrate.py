@@ -1,0 +1,501 @@
+"""`fe-strategy calibrate` with an analytic fake lap: recovery, identifiability, bad input, failures, held-out.
+
+``AnalyticLap`` has LapProblem's constructor and ``solve``; its lap time, energy and temperature rise are
+known smooth functions of the case conditions (mass, friction scale, aero areas, width offset, ...), and it
+gives the lap-time sensitivity as the solver does (here by central differences of its own formula).  So
+synthetic observations made with known parameters must be recovered, and the pair ``lift_area_m2`` and
+``width_offset_m``, which enter its lap time and energy only through their sum, cannot be told apart.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from fe_strategy.data.cars import load_car
+from fe_strategy.data.track import load_track
+from fe_strategy.ocp.conditions import LapConditions
+from fe_strategy.ocp.solution import LapSolution, SolveStats
+from fe_strategy.study.calibration import evaluate, read_record, run_calibration
+from fe_strategy.study.calibration.fit import CalibrationReporter
+
+# Exact synthetic data are fitted to this relative accuracy (the fit's own tolerance is far tighter).
+RECOVERY_REL = 1e-5
+SENSITIVITY_NAMES = ("mass_kg", "mu_scale", "lift_area_m2", "drag_area_m2", "width_offset_m", "rolling_resistance",
+                     "driveline_efficiency", "resistance_scale", "cooling_scale")
+
+
+def analytic_figures(c: LapConditions) -> tuple[float, float, float]:
+    """(lap time s, energy kWh, temperature rise K) of resolved conditions: smooth, with known dependences."""
+    power = c.power_limit_kw / 200.0
+    mass = c.mass_kg / 900.0
+    grip = c.mu_scale * (1.0 + 0.04 * (c.lift_area_m2 + c.width_offset_m))   # the pair only through its sum
+    # Mass and drag act differently at each power limit, so laps at two limits can tell them apart.
+    lap_s = (60.0 * mass ** (0.2 + 0.2 * power) * grip**-0.5 * power**-0.25
+             * (1.0 + 0.08 * (c.drag_area_m2 - 0.9) * power) + 200.0 * (c.rolling_resistance - 0.01))
+    energy_kwh = (1.4 * mass**0.7 * power**0.6 * (1.0 + 0.3 * (c.drag_area_m2 - 0.9) * power**2)
+                  / c.driveline_efficiency)
+    delta_t_k = 1.5 * c.resistance_scale * energy_kwh**2 / math.sqrt(c.cooling_scale)
+    return lap_s, energy_kwh, delta_t_k
+
+
+def synthetic_solution(track, c: LapConditions, status: str = "optimal") -> LapSolution:
+    """A LapSolution of ``analytic_figures`` (resolved conditions): t(s), energy and temperature channels."""
+    lap_s, energy_kwh, delta_t_k = analytic_figures(c)
+    s = np.linspace(0.0, float(track.length_m), 41)
+    frac = s / s[-1]
+    channels = {"s": s, "t": lap_s * (frac + 0.02 * np.sin(2 * np.pi * frac)), "energy_j": energy_kwh * 3.6e6 * frac,
+                "t_batt_c": c.t_batt0_c + delta_t_k * frac}
+    stats = SolveStats(status=status, ipopt_status="Solve_Succeeded" if status == "optimal" else "Failed",
+                       message="synthetic", iterations=1, solve_time_s=0.0, time_in_functions_s=0.0,
+                       time_in_solver_s=0.0, n_variables=1, n_constraints=1)
+    return LapSolution(stats=stats, channels=channels, conditions=dataclasses.asdict(c),
+                       quadrature_weights_m=np.diff(s))
+
+
+class AnalyticLap:
+    """LapProblem's interface around ``analytic_figures``.  Class-level log: ``solves`` (one (conditions, the
+    warm start's conditions or None) per solve), ``builds``; ``fail_when(conditions)`` -> True fails a solve."""
+
+    solves: list = []
+    builds = 0
+    fail_when = None
+
+    def __init__(self, track, car, mesh=None, phases=None, options=None):
+        self.track, self.car = track, car
+        type(self).builds += 1
+
+    def solve(self, conditions, warm_start=None, **kw):
+        cls = type(self)
+        c = conditions.resolve(self.car)
+        cls.solves.append((c, None if warm_start is None else warm_start.conditions))
+        if cls.fail_when is not None and cls.fail_when(c):
+            return synthetic_solution(self.track, c, "failed")
+        sol = synthetic_solution(self.track, c)
+        sol.sensitivity = {name: self._slope(c, name) for name in SENSITIVITY_NAMES}
+        return sol
+
+    @staticmethod
+    def _slope(c: LapConditions, name: str) -> float:
+        h = 1e-6 * max(abs(getattr(c, name)), 1.0)
+        # A plain namespace: a central difference may step past a condition's range (efficiency 1).
+        up, down = (analytic_figures(SimpleNamespace(**{**dataclasses.asdict(c), name: getattr(c, name) + d}))[0]
+                    for d in (h, -h))
+        return (up - down) / (2 * h)
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    monkeypatch.setattr(AnalyticLap, "solves", [])
+    monkeypatch.setattr(AnalyticLap, "builds", 0)
+    monkeypatch.setattr(AnalyticLap, "fail_when", None)
+    monkeypatch.setattr(evaluate, "PROBLEM_FACTORY", AnalyticLap)
+    return AnalyticLap
+
+
+TRUTH = {"mass_kg": 950.0, "mu_scale": 1.05, "drag_area_m2": 1.0, "resistance_scale": 1.2}
+
+
+def synthetic(**fields) -> LapSolution:
+    """The fake's lap of this case (outside any calibration: nothing is logged)."""
+    car = load_car("gen2")
+    return synthetic_solution(load_track("test_circuit"), LapConditions(**fields).resolve(car))
+
+
+def observed(quantity: str, power_mode: str | None = None, sector=None, **values) -> float:
+    """What the fake gives for this case with these parameter values (the synthetic observation)."""
+    sol = synthetic(power_mode=power_mode, **values)
+    if sector is not None:
+        s, t = sol["s"], sol["t"]
+        return float(np.interp(sector[1], s, t) - np.interp(sector[0], s, t))
+    return float(getattr(sol, quantity))
+
+
+def free_table(name, low, high, **extra) -> str:
+    lines = ["[[free]]", f'name = "{name}"', f"low = {low!r}", f"high = {high!r}"]
+    lines += [f"{k} = {v!r}" for k, v in extra.items()]
+    return "\n".join(lines) + "\n"
+
+
+def observation(obs_id, quantity, value, sd, table="observations", **fields) -> str:
+    lines = [f"[[{table}]]", f'id = "{obs_id}"', f'quantity = "{quantity}"', f"value = {value!r}", f"sd = {sd!r}"]
+    for k, v in fields.items():
+        lines.append(f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"')
+    return "\n".join(lines) + "\n"
+
+
+HEAD = 'track = "test_circuit"\ncar = "gen2"\n[mesh]\nintervals = 10\n'
+
+
+@pytest.fixture
+def write_cal(tmp_path):
+    def write(body: str, name: str = "cal", top: str = "") -> object:
+        path = tmp_path / f"{name}.toml"
+        path.write_text(f'name = "{name}"\n' + top + HEAD + body)
+        return path
+    return write
+
+
+SECTOR = [300.0, 900.0]
+
+
+LOW_KW, HIGH_KW = 120.0, 250.0   # two power limits far enough apart to tell mass from drag
+
+
+def recovery_body(held_out: str = "") -> str:
+    free = (free_table("mass_kg", 850.0, 1050.0) + free_table("mu_scale", 0.8, 1.2)
+            + free_table("drag_area_m2", 0.6, 1.4) + free_table("resistance_scale", 0.5, 2.0))
+    low, high = {"power_limit_kw": LOW_KW}, {"power_limit_kw": HIGH_KW}
+    obs = (observation("lap_low", "lap_time_s", observed("lap_time_s", **low, **TRUTH), 0.01, **low)
+           + observation("lap_high", "lap_time_s", observed("lap_time_s", **high, **TRUTH), 0.01, **high)
+           + observation("energy_low", "energy_kwh", observed("energy_kwh", **low, **TRUTH), 0.0002, **low)
+           + observation("energy_high", "energy_kwh", observed("energy_kwh", **high, **TRUTH), 0.0002, **high)
+           + observation("heat_low", "delta_t_k", observed("delta_t_k", **low, **TRUTH), 0.05, **low)
+           + observation("sector_high", "sector_time_s", observed("", sector=SECTOR, **high, **TRUTH), 0.01,
+                         sector=SECTOR, **high))
+    return free + obs + held_out
+
+
+def test_recovers_known_parameters_within_their_standard_errors(fake, write_cal, tmp_path):
+    result = run_calibration(write_cal(recovery_body()), tmp_path / "out" / "cal.h5")
+    for name, truth in TRUTH.items():
+        p = result.parameter(name)
+        assert abs(p.value - truth) <= RECOVERY_REL * abs(truth), (name, p.value, truth)
+        assert abs(p.value - truth) <= p.se, (name, p.value, truth, p.se)
+        assert 0 < p.se < math.inf and p.identifiable, (name, p.verdict)
+    assert all(abs(r.residual_sd) < 1e-3 for r in result.fitted)
+    # Two laps (race, qualifying): every solve after a lap's first starts from that lap's own last solution.
+    first: dict[float, bool] = {}
+    for conditions, start in fake.solves:
+        if conditions.power_limit_kw in first:
+            assert start is not None and start["power_limit_kw"] == conditions.power_limit_kw
+        first[conditions.power_limit_kw] = True
+    assert fake.builds == 1   # one car, one problem, re-solved
+    assert result.solves == len(fake.solves)
+
+
+def test_lap_times_use_the_sensitivities_and_no_extra_solve(fake, write_cal, tmp_path):
+    truth = {"mass_kg": 950.0, "drag_area_m2": 1.0}
+    body = (free_table("mass_kg", 850.0, 1050.0) + free_table("drag_area_m2", 0.6, 1.4)
+            + observation("low", "lap_time_s", observed("lap_time_s", power_limit_kw=LOW_KW, **truth), 0.01,
+                          power_limit_kw=LOW_KW)
+            + observation("high", "lap_time_s", observed("lap_time_s", power_limit_kw=HIGH_KW, **truth), 0.01,
+                          power_limit_kw=HIGH_KW))
+    result = run_calibration(write_cal(body), tmp_path / "cal.h5")
+    record = read_record(tmp_path / "cal.h5")
+    assert not any(kind.startswith("fd:") for kind in record["kind"])
+    assert result.solves == 2 * result.evaluations == len(fake.solves)
+    for name, value in truth.items():
+        assert result.parameter(name).value == pytest.approx(value, rel=RECOVERY_REL)
+
+
+def test_a_pair_entering_only_through_its_sum_is_not_identifiable(fake, write_cal, tmp_path):
+    truth = {"mass_kg": 950.0, "lift_area_m2": 2.0, "width_offset_m": -0.3}
+    body = (free_table("mass_kg", 850.0, 1050.0) + free_table("lift_area_m2", 1.0, 3.0)
+            + free_table("width_offset_m", -1.0, 1.0)
+            + observation("race", "lap_time_s", observed("lap_time_s", "race", **truth), 0.01, power_mode="race")
+            + observation("quali", "lap_time_s", observed("lap_time_s", "qualifying", **truth), 0.01,
+                          power_mode="qualifying")
+            + observation("energy", "energy_kwh", observed("energy_kwh", "race", **truth), 0.002, power_mode="race"))
+    result = run_calibration(write_cal(body), tmp_path / "cal.h5")
+    lift, width, mass = (result.parameter(n) for n in ("lift_area_m2", "width_offset_m", "mass_kg"))
+    assert not lift.identifiable and "width_offset_m" in lift.verdict
+    assert not width.identifiable and "lift_area_m2" in width.verdict
+    i, j = result.names.index("lift_area_m2"), result.names.index("width_offset_m")
+    assert abs(result.correlation[i][j]) > 0.95
+    assert mass.identifiable and mass.value == pytest.approx(950.0, rel=RECOVERY_REL)
+    # The sum is what the laps pin down.
+    assert lift.value + width.value == pytest.approx(truth["lift_area_m2"] + truth["width_offset_m"], rel=1e-4)
+
+
+def test_a_prior_the_observations_do_not_improve_on_is_reported(fake, write_cal, tmp_path):
+    body = (free_table("mass_kg", 850.0, 1050.0) + free_table("rolling_resistance", 0.0, 0.05, prior_sd=0.002)
+            + observation("race", "lap_time_s", observed("lap_time_s", "race", mass_kg=950.0), 0.01,
+                          power_mode="race"))
+    result = run_calibration(write_cal(body), tmp_path / "cal.h5")
+    crr = result.parameter("rolling_resistance")
+    assert not crr.identifiable and "prior" in crr.verdict
+    assert crr.se <= crr.prior_sd
+
+
+def test_a_parameter_pushed_to_its_bound_is_a_finding(fake, write_cal, tmp_path):
+    body = (free_table("mass_kg", 850.0, 920.0)
+            + observation("race", "lap_time_s", observed("lap_time_s", "race", mass_kg=950.0), 0.01,
+                          power_mode="race"))
+    result = run_calibration(write_cal(body), tmp_path / "cal.h5")
+    mass = result.parameter("mass_kg")
+    assert mass.bound == "high" and mass.value == pytest.approx(920.0) and not mass.identifiable
+    assert "pushed to its high bound" in mass.verdict
+
+
+def test_held_out_observations_are_reported_and_never_fitted(fake, write_cal, tmp_path):
+    without = run_calibration(write_cal(recovery_body(), "a"), tmp_path / "a.h5")
+    solves_without = len(fake.solves)
+    fake.solves.clear()
+    held = observation("lap_attack", "lap_time_s", 70.0, 0.01, table="held_out", power_mode="attack", soc0=0.8)
+    held += observation("energy_race_held", "energy_kwh", 1.5, 0.01, table="held_out", power_mode="race",
+                        t_ambient_c=30.0)
+    held += observation("heat_high", "delta_t_k", 3.0, 0.1, table="held_out", power_limit_kw=HIGH_KW)
+    with_held = run_calibration(write_cal(recovery_body(held), "b"), tmp_path / "b.h5")
+    assert with_held.values == without.values                       # identical, bit for bit
+    assert [r.model for r in with_held.fitted] == [r.model for r in without.fitted]
+    assert len(fake.solves) == solves_without + 2                   # the two held-out laps, once each
+    attack = load_car("gen2").power_limit_kw("attack")
+    solved_attack = [i for i, (c, _) in enumerate(fake.solves) if c.power_limit_kw == attack and c.soc0 == 0.8]
+    assert solved_attack and min(solved_attack) >= len(fake.solves) - 2   # solved after the fit only
+    ids = {r.id: r for r in with_held.held_out}
+    assert set(ids) == {"lap_attack", "energy_race_held", "heat_high"}
+    model = synthetic(power_mode="attack", soc0=0.8, **with_held.values)
+    assert ids["lap_attack"].model == pytest.approx(model.lap_time_s, rel=1e-12)
+    assert ids["lap_attack"].residual_sd == pytest.approx((model.lap_time_s - 70.0) / 0.01)
+    assert ids["heat_high"].case_id == "lap_high"   # shares a fitted lap: no extra solve
+
+
+def test_cli_writes_record_report_car_and_track(fake, cli, write_cal, tmp_path):
+    truth = {"mass_kg": 950.0, "width_offset_m": -0.5}
+    body = (free_table("mass_kg", 850.0, 1050.0) + free_table("width_offset_m", -1.5, 1.0)
+            + observation("race", "lap_time_s", observed("lap_time_s", "race", **truth), 0.01, power_mode="race",
+                          source="synthetic race lap")
+            + observation("energy", "energy_kwh", observed("energy_kwh", "race", **truth), 0.002, power_mode="race")
+            + observation("quali", "lap_time_s", observed("lap_time_s", "qualifying", **truth), 0.01,
+                          power_mode="qualifying"))
+    out = tmp_path / "res" / "cal.h5"
+    code, stdout, stderr = cli("calibrate", write_cal(body), "--out", out)
+    assert code == 0, stderr
+    assert "iteration 1: cost" in stderr and "solves" in stderr
+    record = read_record(out)
+    assert record["result"]["parameters"][0]["name"] == "mass_kg"
+    assert record["values"].shape[1] == 2 and len(record["kind"]) == len(record["cost"])
+    fitted = [p["value"] for p in record["result"]["parameters"]]
+    at_fit = [i for i, k in enumerate(record["kind"]) if k == "point" and list(record["values"][i]) == fitted]
+    assert at_fit and list(record["model"][at_fit[0]]) == [r["model"] for r in record["result"]["fitted"]]
+    assert record["observations"] == ["race", "energy", "quali"]
+    report = (tmp_path / "res" / "cal.md").read_text()
+    assert "## Fitted values" in report and "mass_kg" in report and "synthetic race lap" in report
+    car = load_car(tmp_path / "res" / "cal-car.toml")
+    assert car.body.mass_kg == pytest.approx(950.0, rel=RECOVERY_REL)
+    assert car.body.sources["mass_kg"] == "C: fitted by cal.toml on race, energy, quali"
+    assert car.body.car_width_m == load_car("gen2").body.car_width_m   # the rest is gen2's
+    track = load_track(tmp_path / "res" / "cal-track.toml")
+    base = load_track("test_circuit")
+    s = np.linspace(0.0, base.length_m, 50, endpoint=False)
+    assert np.allclose(track.w_left(s) - base.w_left(s), -0.5, atol=1e-4)
+    assert np.allclose(track.w_right(s) - base.w_right(s), -0.5, atol=1e-4)
+
+
+def test_workers_give_the_same_fit(fake, write_cal, tmp_path):
+    serial = run_calibration(write_cal(recovery_body(), "s"), tmp_path / "s.h5")
+    parallel = run_calibration(write_cal(recovery_body(), "p"), tmp_path / "p.h5", workers=2)
+    assert parallel.workers == 2
+    assert parallel.values == serial.values and parallel.solves == serial.solves
+
+
+def test_a_failed_solve_stops_with_exit_1_and_keeps_the_record(fake, cli, write_cal, tmp_path):
+    fake.fail_when = staticmethod(lambda c: c.mass_kg > 930.0)
+    body = (free_table("mass_kg", 850.0, 1050.0)
+            + observation("race", "lap_time_s", observed("lap_time_s", "race", mass_kg=950.0), 0.01,
+                          power_mode="race"))
+    out = tmp_path / "cal.h5"
+    code, _, stderr = cli("calibrate", write_cal(body), "--out", out)
+    assert code == 1
+    assert "case race failed" in stderr and str(out) in stderr
+    record = read_record(out)
+    assert record["result"] is None
+    assert record["status"][-1] == ["failed"] and record["status"][0] == ["optimal"]
+    assert len(record["kind"]) >= 2
+    assert not (tmp_path / "cal-car.toml").exists()
+
+
+def test_a_fit_cut_short_by_max_evaluations_says_so(fake, write_cal, tmp_path):
+    result = run_calibration(write_cal(recovery_body(), top="max_evaluations = 1\n"), tmp_path / "cal.h5")
+    assert result.evaluations == 1 and any("before converging" in n for n in result.notes)
+    done = run_calibration(write_cal(recovery_body(), "full"), tmp_path / "full.h5")
+    assert not any("before converging" in n for n in done.notes)
+
+
+class _Progress(CalibrationReporter):
+    def __init__(self):
+        self.lines = []
+
+    def iteration(self, progress):
+        self.lines.append(progress)
+
+
+def test_progress_per_iteration(fake, write_cal, tmp_path):
+    reporter = _Progress()
+    result = run_calibration(write_cal(recovery_body()), tmp_path / "cal.h5", reporter=reporter)
+    assert [p.iteration for p in reporter.lines] == list(range(1, result.iterations + 1))
+    assert reporter.lines[0].values["mass_kg"] == pytest.approx(900.0)   # the car's value: the default start
+    assert all(b.solves > a.solves for a, b in zip(reporter.lines, reporter.lines[1:], strict=False))
+    assert reporter.lines[-1].cost <= reporter.lines[0].cost
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Bad input: one line naming the file and the field, exit 2, nothing solved
+
+GOOD_OBS = observation("race", "lap_time_s", 70.0, 0.01, power_mode="race")
+BAD_INPUT = {
+    "unknown parameter": (free_table("downforce", 0.0, 1.0) + GOOD_OBS, "free[0].name"),
+    "unknown quantity": (free_table("mass_kg", 850.0, 1050.0)
+                         + observation("race", "top_speed_kmh", 250.0, 1.0, power_mode="race"),
+                         "observations[0] (id 'race'): quantity"),
+    "start outside bounds": (free_table("mass_kg", 850.0, 1050.0, start=1100.0) + GOOD_OBS,
+                             "free[0] (name 'mass_kg'): start = 1100"),
+    "prior outside bounds": (free_table("mass_kg", 850.0, 1050.0, prior=800.0, prior_sd=10.0) + GOOD_OBS,
+                             "free[0] (name 'mass_kg'): prior = 800"),
+    "the car's value outside bounds": (free_table("mass_kg", 920.0, 1050.0) + GOOD_OBS,
+                                       "free[0] (name 'mass_kg'): start"),
+    "fewer observations than free parameters": (free_table("mass_kg", 850.0, 1050.0)
+                                                + free_table("mu_scale", 0.8, 1.2) + GOOD_OBS, "observations:"),
+    "held-out identical to a fitted one": (
+        free_table("mass_kg", 850.0, 1050.0) + GOOD_OBS
+        + observation("again", "lap_time_s", 71.0, 0.01, table="held_out", power_mode="race"),
+        "held_out[0] (id 'again')"),
+    "held-out identical through defaults": (
+        free_table("mass_kg", 850.0, 1050.0) + observation("race", "lap_time_s", 70.0, 0.01)
+        + observation("again", "lap_time_s", 71.0, 0.01, table="held_out", power_mode="race", soc0=1.0),
+        "held_out[0] (id 'again')"),
+    "low above high": (free_table("mass_kg", 1050.0, 850.0) + GOOD_OBS, "free[0] (name 'mass_kg'): low"),
+    "bound outside what the parameter allows": (free_table("mu_scale", 0.0, 1.2) + GOOD_OBS,
+                                                "free[0] (name 'mu_scale'): low = 0"),
+    "width offset narrower than the car": (free_table("width_offset_m", -5.0, 1.0) + GOOD_OBS,
+                                           "free[0] (name 'width_offset_m'): low"),
+    "free parameter set by an observation": (
+        free_table("mass_kg", 850.0, 1050.0) + observation("race", "lap_time_s", 70.0, 0.01, mass_kg=900.0),
+        "observations[0] (id 'race'): mass_kg"),
+    "sector time without a sector": (free_table("mass_kg", 850.0, 1050.0)
+                                     + observation("s1", "sector_time_s", 10.0, 0.01),
+                                     "observations[0] (id 's1'): sector"),
+    "sector beyond the lap": (free_table("mass_kg", 850.0, 1050.0)
+                              + observation("s1", "sector_time_s", 10.0, 0.01, sector=[100.0, 99999.0]),
+                              "observations[0] (id 's1'): sector"),
+    "sd not positive": (free_table("mass_kg", 850.0, 1050.0) + observation("race", "lap_time_s", 70.0, 0.0),
+                        "observations[0] (id 'race'): sd"),
+    "unknown key": (free_table("mass_kg", 850.0, 1050.0, step=1.0) + GOOD_OBS, "free[0] (name 'mass_kg'): step"),
+    "duplicate id": (free_table("mass_kg", 850.0, 1050.0) + GOOD_OBS
+                     + observation("race", "energy_kwh", 1.5, 0.01, table="held_out"), "held_out[0].id"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUT))
+def test_bad_input_is_one_line_exit_2_and_nothing_solved(case, fake, cli, write_cal, tmp_path):
+    body, field = BAD_INPUT[case]
+    path = write_cal(body)
+    out = tmp_path / "never.h5"
+    code, _, stderr = cli("calibrate", path, "--out", out)
+    assert code == 2, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    assert str(path) in lines[0] and field in lines[0], lines[0]
+    assert fake.solves == [] and fake.builds == 0
+    assert not out.exists()
+
+
+def test_a_foreign_output_file_is_left_alone(fake, cli, write_cal, tmp_path):
+    out = tmp_path / "notes.h5"
+    out.write_text("not a record")
+    code, _, stderr = cli("calibrate", write_cal(free_table("mass_kg", 850.0, 1050.0) + GOOD_OBS), "--out", out)
+    assert code == 2 and "not an fe-strategy calibration record" in stderr
+    assert out.read_text() == "not a record" and fake.solves == []
+
+
+def test_the_readme_calibration_example_is_a_valid_file(tmp_path):
+    from pathlib import Path
+
+    from fe_strategy.study.calibration import load_calibration, resolve_calibration
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## Calibration", 1)[1]
+    example = section.split("```toml\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "my_laps.toml"
+    path.write_text(example)
+    cal = resolve_calibration(load_calibration(path), path)
+    assert [p.name for p in cal.parameters] == ["mass_kg", "width_offset_m"]
+    assert [o.quantity for o in cal.observations] == ["lap_time_s", "sector_time_s"] and len(cal.held_out) == 1
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Track sidecars: [width] offset_m
+
+
+def _sidecar_with_offset(tmp_path, shipped: str, width_table: str):
+    from fe_strategy.data.track import TRACKS_DIR
+
+    text = (TRACKS_DIR / f"{shipped}.toml").read_text()
+    head, _, rest = text.partition("\n[width]")
+    if rest:  # drop the shipped [width] table (it ends at the next table)
+        rest = rest[rest.find("\n[") if "\n[" in rest else len(rest):]
+    text = head.replace('data = "', f'data = "{TRACKS_DIR}/') + "\n" + width_table + rest
+    text = text.replace('licence_file = "', f'licence_file = "{TRACKS_DIR}/')
+    path = tmp_path / f"{shipped}-offset.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("shipped, width_table", [
+    ("test_circuit", '[width]\ntotal_m = 10.0\noffset_m = -0.75\nstatus = "calibrated"\nreason = "test"\n'),
+    ("berlin_2018", '[width]\noffset_m = -0.75\nstatus = "calibrated"\nreason = "test"\n'),   # the data's widths
+    ("marrakesh", '[width]\ntotal_m = 12.0\noffset_m = -0.75\nstatus = "calibrated"\nreason = "test"\n'),
+])
+def test_a_sidecar_width_offset_moves_both_edges_by_exactly_that(tmp_path, shipped, width_table):
+    base = load_track(shipped)
+    moved = load_track(_sidecar_with_offset(tmp_path, shipped, width_table))
+    s = np.linspace(0.0, base.length_m, 997, endpoint=False)
+    assert np.allclose(moved.w_left(s) - base.w_left(s), -0.75, rtol=0, atol=1e-9)
+    assert np.allclose(moved.w_right(s) - base.w_right(s), -0.75, rtol=0, atol=1e-9)
+    assert np.allclose(moved.curvature(s), base.curvature(s), rtol=0, atol=1e-12)
+    assert "offset -0.75 m" in moved.source
+
+
+@pytest.mark.parametrize("shipped, width_table, field", [
+    ("test_circuit", '[width]\ntotal_m = 10.0\noffset_m = "wide"\nstatus = "calibrated"\nreason = "x"\n',
+     "width.offset_m"),
+    ("test_circuit", '[width]\ntotal_m = 10.0\noffset_m = -6.0\nstatus = "calibrated"\nreason = "x"\n',
+     "half-width"),
+    ("marrakesh", '[width]\noffset_m = 0.5\nstatus = "calibrated"\nreason = "x"\n', "no track widths"),
+])
+def test_a_bad_width_offset_is_one_clear_error(tmp_path, shipped, width_table, field):
+    from fe_strategy.errors import UserError
+
+    with pytest.raises(UserError, match=field):
+        load_track(_sidecar_with_offset(tmp_path, shipped, width_table))
+
+
+def test_the_offset_sidecar_writer_copies_the_circuit_and_adds_to_its_offset(tmp_path):
+    from fe_strategy.data.track import track_sidecar, write_offset_sidecar
+
+    first = write_offset_sidecar(track_sidecar("marrakesh"), tmp_path / "a" / "m1.toml", -0.5, "C: fitted by x on a")
+    second = write_offset_sidecar(first, tmp_path / "b" / "m2.toml", 0.2, "C: fitted by y on b")
+    base, once, twice = load_track("marrakesh"), load_track(first), load_track(second)
+    s = np.linspace(0.0, base.length_m, 500, endpoint=False)
+    assert np.allclose(once.w_left(s) - base.w_left(s), -0.5, atol=1e-9)
+    assert np.allclose(twice.w_right(s) - base.w_right(s), -0.3, atol=1e-9)
+    text = second.read_text()
+    assert 'status = "calibrated"' in text and "C: fitted by y on b" in text
+    assert "marrakesh_moulay_el_hassan_zaggyai.json" in text
+    inside = write_offset_sidecar(track_sidecar("test_circuit"), tmp_path / "c.toml", 0.1, "C: z")
+    assert load_track(inside).w_left(0.0) == pytest.approx(5.1, abs=1e-12)
+
+
+def test_recovers_mass_and_width_with_the_shared_fake_problem(fake_problem, write_cal, tmp_path):
+    """The study runner's fake (conftest): a quasi-steady lap whose sensitivities are its own differences."""
+    from fe_strategy.ocp.mesh import Mesh
+
+    truth = {"mass_kg": 950.0, "width_offset_m": -0.5}
+    car, track = load_car("gen2"), load_track("test_circuit")
+    problem = fake_problem(track, car, Mesh(intervals=10))
+    laps = {mode: problem.solve(LapConditions(power_mode=mode, **truth)) for mode in ("race", "qualifying")}
+    body = (free_table("mass_kg", 850.0, 1050.0) + free_table("width_offset_m", -1.5, 1.0)
+            + "".join(observation(m, "lap_time_s", laps[m].lap_time_s, 0.005, power_mode=m) for m in laps)
+            + observation("energy", "energy_kwh", laps["race"].energy_kwh, 0.001, power_mode="race"))
+    fake_problem.calls.clear()
+    result = run_calibration(write_cal(body), tmp_path / "cal.h5")
+    for name, value in truth.items():
+        p = result.parameter(name)
+        assert abs(p.value - value) <= max(p.se, 1e-9), (name, p.value, p.se)
+        assert p.se < 0.1 * abs(p.start - value)   # the observations, not the start, set it
+    assert result.solves == len(fake_problem.calls)

@@ -1,0 +1,63 @@
+"""`fe-strategy calibrate` with the real solver, once: a mass and a width offset recovered from two laps.
+
+Two observation laps of test_circuit are solved first with a known mass and width offset (at 100 kW, and
+at race power under a binding 0.5 kWh energy cap); the calibration then starts away from both and fits them
+to those two lap times, with the lap-time Jacobian from the solver's own sensitivities.  It must recover
+both within their standard errors, and those must be small against the distance it had to travel.
+
+The two conditions are chosen so that mass and width act differently on them (d t/d m over d t/d w differs
+by about a third) and so that, at this coarse mesh, a warm chain of re-solves lands on the same lap as a
+cold solve: qualifying power (250 kW) and 60 kW do not (their chains end 0.2-0.4 s away from the cold lap,
+a local optimum, docs/correlation.md).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import pytest
+
+from fe_strategy.data.cars import load_car
+from fe_strategy.data.track import load_track
+from fe_strategy.ocp.conditions import LapConditions
+from fe_strategy.ocp.ipopt import SolverOptions
+from fe_strategy.ocp.mesh import Mesh
+from fe_strategy.ocp.problem import LapProblem
+from fe_strategy.study.calibration import read_record, run_calibration
+
+pytestmark = pytest.mark.slow
+
+INTERVALS = 30
+TRUTH = {"mass_kg": 950.0, "width_offset_m": -0.5}
+START = {"mass_kg": 900.0, "width_offset_m": 0.0}
+LAP_SD_S = 0.005
+CASES = {"p100": {"power_limit_kw": 100.0}, "capped": {"power_mode": "race", "energy_cap_kwh": 0.5}}
+# One cold start line instead of two: the first solve of each lap is cold, the rest are warm.
+OPTIONS = SolverOptions(cold_starts=("racing_line",))
+
+
+def _toml_fields(fields: dict) -> str:
+    return "".join(f'{k} = "{v}"\n' if isinstance(v, str) else f"{k} = {v!r}\n" for k, v in fields.items())
+
+
+def test_recovers_a_mass_and_a_width_offset_from_two_laps(tmp_path):
+    problem = LapProblem(load_track("test_circuit"), load_car("gen2"), Mesh(intervals=INTERVALS), options=OPTIONS)
+    laps = {cid: problem.solve(LapConditions(**fields, **TRUTH)) for cid, fields in CASES.items()}
+    assert all(lap.stats.ok for lap in laps.values()), {c: lap.stats.message for c, lap in laps.items()}
+    observations = "".join(
+        f'[[observations]]\nid = "{cid}"\n{_toml_fields(CASES[cid])}quantity = "lap_time_s"\n'
+        f"value = {laps[cid].lap_time_s!r}\nsd = {LAP_SD_S}\n" for cid in CASES)
+    path = tmp_path / "real.toml"
+    path.write_text(
+        f'track = "test_circuit"\ncar = "gen2"\nmax_evaluations = 15\n[mesh]\nintervals = {INTERVALS}\n'
+        f'[[free]]\nname = "mass_kg"\nlow = 850.0\nhigh = 1000.0\nstart = {START["mass_kg"]}\n'
+        f'[[free]]\nname = "width_offset_m"\nlow = -1.5\nhigh = 0.5\nstart = {START["width_offset_m"]}\n'
+        + observations)
+    result = run_calibration(path, tmp_path / "real.h5", problem_factory=partial(LapProblem, options=OPTIONS))
+    for name, truth in TRUTH.items():
+        p = result.parameter(name)
+        assert abs(p.value - truth) <= p.se, (name, p.value, truth, p.se, p.verdict)
+        assert p.se < 0.25 * abs(START[name] - truth), (name, p.se)
+    # The lap-time Jacobian came from the sensitivities: no finite-difference solve.
+    assert not any(kind.startswith("fd:") for kind in read_record(tmp_path / "real.h5")["kind"])
+    assert result.solves == len(CASES) * result.evaluations
