@@ -247,7 +247,8 @@ def test_the_boundary_polish_replaces_a_case_with_a_faster_lap(write_study, tmp_
     """Caps 0.75, 0.6, 0.5 in chains of two: [0.75 cold, 0.6 warm from it] and [0.5 cold].  The warm 0.6
     lap is a slower local optimum than the one reached from the 0.5 lap (0.07 % slower, measured): the
     polish re-solves 0.6 from 0.5 and the file ends with that lap, faster by more than POLISH_REL_TOL than
-    the lap the chain had stored (as the reporter saw it stored).  The cases it did not replace stay as the chains left them."""
+    the lap the chain had stored (as the reporter saw it stored).  The cases it did not replace stay as the
+    chains left them."""
     study = write_study(energy_grid([0.75, 0.6, 0.5]), name="polish", intervals=INTERVALS)
     chains = StoredLaps()
     run = run_study(study, tmp_path / "polish.h5", chain_cases=2, reporter=chains)
