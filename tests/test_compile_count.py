@@ -2,8 +2,10 @@
 
 A fresh compile cache; the Marrakesh problem compiles its two NLPs (quasi-static guess stage and the
 7-DOF car); a cold solve on another circuit with the same car and mesh size then compiles nothing, and
-its lap is the one CasADi's virtual machine finds from the same NLP built uncompiled (an independent
-evaluation of the circuit's parameters).
+its lap is an optimum of that circuit's NLP built uncompiled and evaluated by CasADi's virtual machine
+(an independent evaluation of the circuit's parameters): started there, that NLP converges at once to the
+same lap.  (A cold solve of each would not do: the two evaluate in a different floating-point order, and
+the cold homotopy's path, hence its local optimum, depends on it.)
 """
 
 from __future__ import annotations
@@ -22,6 +24,9 @@ pytestmark = pytest.mark.slow
 
 MESH = Mesh(intervals=16)          # small: the test is about what compiles, not about accuracy
 ONE_START = SolverOptions(cold_starts=("racing_line",))
+# A primal-dual start at the optimum of the same NLP: a handful of iterations to re-verify it (estimated;
+# a start elsewhere takes a hundred or more on this circuit).
+WARM_AT_OPTIMUM_ITERATIONS = 25
 
 
 @pytest.mark.skipif(not codegen.enabled(), reason="needs gcc (compiled NLPs)")
@@ -41,7 +46,9 @@ def test_a_second_circuit_compiles_nothing_and_solves_its_own_lap(tmp_path, monk
 
     uncompiled = LapProblem(load_track("test_circuit"), car, MESH,
                             options=SolverOptions(cold_starts=("racing_line",), codegen=False))
-    reference = uncompiled.solve(LapConditions(power_mode="race"))
-    assert reference.stats.status == "optimal"
-    # Marrakesh is 74 s and test_circuit 40 s a lap: a library carrying the first circuit would be far off.
+    reference = uncompiled.solve(LapConditions(power_mode="race"), warm_start=lap)
+    assert reference.stats.status == "optimal" and reference.stats.warm_started
+    # Marrakesh is 74 s and test_circuit 40 s a lap: the optimum of a library carrying the first circuit
+    # would be neither feasible nor optimal here.
+    assert reference.stats.iterations <= WARM_AT_OPTIMUM_ITERATIONS
     assert lap.lap_time_s == pytest.approx(reference.lap_time_s, rel=1e-6)

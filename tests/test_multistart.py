@@ -1,8 +1,10 @@
 """Multi-start cold solves: the homotopy runs from each start line and the fastest lap is kept.
 
-On test_circuit (40 intervals, no cap) the racing-line and centreline starts land in different local
-optima; the solve must keep the faster, record both, and the kept lap must be a true optimum (a warm
-re-solve from it stays there).
+On test_circuit at 40 intervals under a 0.6 kWh cap the racing-line and centreline starts land in
+different local optima (0.2 % apart, measured on 2026-12-16; without a cap, the case this test used
+before the guess stage carried the wheels' inertia, both now find the same lap); the solve must
+keep the faster, record both, and the kept lap must be a true optimum (a warm re-solve from it stays
+there).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ def lap():
 
 @pytest.fixture(scope="module")
 def free(lap):
-    return lap.solve(power_mode="race")
+    return lap.solve(power_mode="race", energy_cap_kwh=0.6)
 
 
 def test_every_start_is_recorded_and_the_fastest_is_kept(free):
@@ -41,5 +43,5 @@ def test_every_start_is_recorded_and_the_fastest_is_kept(free):
 
 
 def test_the_kept_lap_is_a_local_optimum(lap, free):
-    again = lap.solve(power_mode="race", warm_start=free)
+    again = lap.solve(power_mode="race", energy_cap_kwh=0.6, warm_start=free)
     assert again.stats.warm_started and again.lap_time_s == pytest.approx(free.lap_time_s, rel=1e-5)

@@ -303,7 +303,11 @@ def circle_problem(tmp_path_factory):
 
     track = load_track(write_circle(tmp_path_factory.mktemp("circle")))
     # CasADi's VM rather than compiled functions: this small NLP builds in seconds and compiles nothing.
-    return LapProblem(track, load_car("gen2"), Mesh(intervals=CIRCLE_INTERVALS), options=SolverOptions(codegen=False))
+    # IPOPT's tolerance 1e-9 instead of 1e-6: at 1e-6 the cost (lap / 100 s) is converged to 5e-7, and a
+    # lap that weaves 3.5 mm inside the edge, 5 ppm faster than the steady one, already passes it
+    # (measured 2026-12-16); the steady lap these tests compare with needs the tighter tolerance.
+    return LapProblem(track, load_car("gen2"), Mesh(intervals=CIRCLE_INTERVALS),
+                      options=SolverOptions(codegen=False, tol=1e-9))
 
 
 @pytest.fixture(scope="module")

@@ -140,6 +140,26 @@ def _vehicle_vectors(car: Car, X: dict, Z: dict, p: list, qs: bool):
     return vx, fz, inp, [t_amb, r_scale, c_scale], omega
 
 
+def _rolling_wheel_acceleration(car: Car, X: dict, xdot, steer_rate_rads, kappa):
+    """d omega_i/dt of a wheel turning at omega = (1 + kappa) v_long / R with kappa held: (1 + kappa)
+    (d v_long / dt) / R, from the body's accelerations and the steer rate (eq. 17-20 differentiated)."""
+    bd = car.body
+    pos = wheel_positions(bd.cg_to_front_axle_m, bd.cg_to_rear_axle_m, bd.half_track_front_m, bd.half_track_rear_m)
+    du, dv, dr = xdot[0], xdot[1], xdot[2]
+    out = []
+    for i in range(4):
+        x_m, y_m = pos[i]
+        vx, vy = X["u"] - X["yaw_rate"] * y_m, X["v"] + X["yaw_rate"] * x_m
+        dvx, dvy = du - dr * y_m, dv + dr * x_m
+        if i < 2:
+            c, s = ca.cos(X["steer"]), ca.sin(X["steer"])
+            dv_long = c * dvx + s * dvy + steer_rate_rads * (-s * vx + c * vy)
+        else:
+            dv_long = dvx
+        out.append((1.0 + kappa[i]) * dv_long / car.wheels.wheel_radius_m)
+    return out
+
+
 def _node_equations(car: Car, X: dict, Z: dict, w, p, curv, qs: bool):
     """d(state)/ds and the path constraints (scaled to order one) at one node."""
     vx, fz, inp, pv, omega = _vehicle_vectors(car, X, Z, list(p), qs)
@@ -173,9 +193,11 @@ def _node_equations(car: Car, X: dict, Z: dict, w, p, curv, qs: bool):
     if qs:
         t_nom = variables.motor_torque_scale_nm(car)
         j = [car.wheels.wheel_inertia_front_kgm2] * 2 + [car.wheels.wheel_inertia_rear_kgm2] * 2
+        spin_up = _rolling_wheel_acceleration(car, X, xdot, w[0] / sf, [Z[f"kappa{i}"] for i in range(1, 5)])
         for i in range(4):
-            # J omega_dot = T_i - F_xi R = 0: the wheel torque balance of eq. 28-31 without inertia.
-            g[f"wheel_balance_{i + 1}"] = j[i] * xdot[3 + i] / t_nom
+            # J omega_dot = T_i - F_xi R with omega_dot the rolling wheel's (eq. 28-31 at a frozen slip):
+            # the full model's wheel spins then start consistent with the guess's torques and forces.
+            g[f"wheel_balance_{i + 1}"] = j[i] * (xdot[3 + i] - spin_up[i]) / t_nom
             # The guess stage stays on the stable side of the friction peak (eq. 25 peak).
             g[f"combined_slip_{i + 1}"] = e["combined_slip"][i]
     return derivs, g

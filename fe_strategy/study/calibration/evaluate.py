@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from fe_strategy.ocp.conditions import LapConditions
+from fe_strategy.study.calibration.spec import LAP_QUANTITY_UNITS
 
 __all__ = ["PROBLEM_FACTORY", "CaseSolver", "PoolSolver", "SerialSolver", "SolveOutcome", "SolveTask",
            "problem_factory"]
@@ -62,6 +63,9 @@ class SolveOutcome:
     lap_time_s: float = float("nan")
     energy_kwh: float = float("nan")
     delta_t_k: float = float("nan")
+    peak_heat_kw: float = float("nan")
+    heat_propel_kj: float = float("nan")
+    heat_regen_kj: float = float("nan")
     sector_times_s: tuple[float, ...] = ()
     sensitivity: dict[str, float] = field(default_factory=dict)
     warm: bool = False                # started from a solution
@@ -88,7 +92,11 @@ def _outcome(task: SolveTask, solution, warm: bool, wall_s: float) -> SolveOutco
     out = SolveOutcome(task.case_id, stats.status, stats.message, warm=warm, solve_s=wall_s)
     if not stats.ok:
         return out
-    out.lap_time_s, out.energy_kwh, out.delta_t_k = solution.lap_time_s, solution.energy_kwh, solution.delta_t_k
+    for name in LAP_QUANTITY_UNITS:
+        try:
+            setattr(out, name, float(getattr(solution, name)))
+        except KeyError:   # a solution without that figure's channels (a synthetic one) leaves it NaN
+            pass
     out.sector_times_s = tuple(sector_time_s(solution, a, b) for a, b in task.sectors)
     out.sensitivity = {k: float(v) for k, v in (getattr(solution, "sensitivity", None) or {}).items()}
     return out

@@ -10,7 +10,7 @@ Layout::
                                      in one parameter), "held_out" (the held-out cases at the optimum)
     /evaluations/cost           (E,) 0.5 * sum of squared residuals in sd ("point" rows; NaN otherwise)
     /evaluations/elapsed_s      (E,) wall time since the calibration started
-    /evaluations/<quantity>     (E, C) lap_time_s, energy_kwh, delta_t_k of every case (NaN: not solved there)
+    /evaluations/<quantity>     (E, C) each lap figure of spec.LAP_QUANTITY_UNITS of every case (NaN: not solved)
     /evaluations/status         (E, C) each case's solve status ("" where it was not solved)
     /evaluations/model          (E, O) each observation's model value, fitted then held-out (attribute
                                        ``observations`` of the root: their ids; NaN where not solved)
@@ -33,13 +33,14 @@ import numpy as np
 
 from fe_strategy.errors import UserError
 from fe_strategy.study.calibration.evaluate import SolveOutcome
+from fe_strategy.study.calibration.spec import LAP_QUANTITY_UNITS
 from fe_strategy.version import __version__
 
 __all__ = ["FORMAT", "EvaluationRow", "check_record_file", "read_record", "write_record"]
 
 FORMAT = "fe-strategy calibration"
 FORMAT_VERSION = 1
-QUANTITIES = ("lap_time_s", "energy_kwh", "delta_t_k")
+QUANTITIES = tuple(LAP_QUANTITY_UNITS)
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,7 @@ def _fill(f, names: list[str], case_ids: list[str], observation_ids: list[str], 
             for j, cid in enumerate(case_ids):
                 if cid in r.outcomes:
                     data[i, j] = getattr(r.outcomes[cid], q)
-        g.create_dataset(q, data=data).attrs["units"] = {"lap_time_s": "s", "energy_kwh": "kWh", "delta_t_k": "K"}[q]
+        g.create_dataset(q, data=data).attrs["units"] = LAP_QUANTITY_UNITS[q]
     status = np.array([[r.outcomes[c].status if c in r.outcomes else "" for c in case_ids] for r in rows],
                       dtype=object).reshape(n, len(case_ids))
     g.create_dataset("status", data=status, dtype=_text())

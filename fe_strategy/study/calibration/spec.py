@@ -65,8 +65,12 @@ FREE_PARAMETERS = ("mass_kg", "mu_scale", "lift_area_m2", "drag_area_m2", "width
 #: A property of the track: it applies to every observation, whatever its car.  The others describe the
 #: calibration's car and apply to the observations of that car only (another car keeps its own values).
 TRACK_PARAMETERS = ("width_offset_m",)
-#: What an observation may measure.
-QUANTITIES = ("lap_time_s", "energy_kwh", "delta_t_k", "sector_time_s")
+#: What an observation may measure, and its unit: the lap's figures (``LapSolution`` properties of the same
+#: name) and the time between two distances.
+LAP_QUANTITY_UNITS = {"lap_time_s": "s", "energy_kwh": "kWh", "delta_t_k": "K", "peak_heat_kw": "kW",
+                      "heat_propel_kj": "kJ", "heat_regen_kj": "kJ"}
+QUANTITY_UNITS = {**LAP_QUANTITY_UNITS, "sector_time_s": "s"}
+QUANTITIES = tuple(QUANTITY_UNITS)
 DEFAULT_MAX_EVALUATIONS = 60
 # Points on which a width offset's bound is checked against the car's width.
 WIDTH_CHECK_POINTS = 2000
@@ -282,7 +286,7 @@ class Observation:
 
     @property
     def unit(self) -> str:
-        return {"lap_time_s": "s", "energy_kwh": "kWh", "delta_t_k": "K", "sector_time_s": "s"}[self.quantity]
+        return QUANTITY_UNITS[self.quantity]
 
     @property
     def label(self) -> str:
