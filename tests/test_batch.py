@@ -102,7 +102,7 @@ def test_the_committed_studies_resolve_in_section_order():
     loaded = dict((s.name, s) for _, s in load_batch(PAPER_DIR))
     assert len(energy_grid_ids(loaded["sec4.2_energy_sweep"])) == 13
     gen3 = loaded["sec4.4_gen2_gen3"]
-    assert {c.case_id: c.car.name for c in gen3.cases}["table7_gen2"] == "gen2"
+    assert {c.case_id: c.car.name for c in gen3.cases}["table7_gen2"] == "gen2-fit"
     assert all(gen3.case(c).car.name == "gen3-paper" for c in energy_grid_ids(gen3))
     assert gen3.case("table7_gen3").conditions.power_limit_kw == 300.0
     tab6 = loaded["sec4.3.3_resistance"]
@@ -157,7 +157,8 @@ def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_p
     ours, verdict = _finding(report, "fig. 5c")
     gain, share = (float(x) for x in re.search(r"Ref 2 gains (-?[\d.]+) s, (-?[\d.]+) % of it", ours).groups())
     assert gain == pytest.approx(laps["ref1"] - laps["ref2"], abs=0.006)
-    assert verdict == ("yes" if share > 50 else "no")
+    # The share is printed to 0 decimals: at a printed 50 % the criterion's side is not in the text.
+    assert verdict == ("yes" if share > 50 else "no") or round(share) == 50
     socs = out / f"sec4.3.1_soc_cases_k{K}.h5"
     peaks = []
     ours, verdict = _finding(report, "fig. 13")

@@ -32,10 +32,10 @@ def _cli(argv, capsys):
 # ---- shipped cars --------------------------------------------------------------------------------
 
 def test_shipped_cars():
-    assert set(shipped_cars()) == {"gen2", "gen3-paper", "gen3"}
+    assert set(shipped_cars()) == {"gen2", "gen2-fit", "gen3-paper", "gen3"}
 
 
-@pytest.mark.parametrize("name", ["gen2", "gen3-paper", "gen3"])
+@pytest.mark.parametrize("name", ["gen2", "gen2-fit", "gen3-paper", "gen3"])
 def test_every_parameter_has_a_value_a_unit_and_a_source(name):
     car = load_car(name)
     assert car.name == name and car.description
@@ -138,7 +138,7 @@ def test_bad_car_file_gives_one_clear_line(tmp_path, capsys, case):
     assert "Traceback" not in err + out
 
 
-@pytest.mark.parametrize("arg, expect", [("gen5", "shipped cars: gen2, gen3, gen3-paper"),
+@pytest.mark.parametrize("arg, expect", [("gen5", "shipped cars: gen2, gen2-fit, gen3, gen3-paper"),
                                          ("no/such/car.toml", "car file not found")])
 def test_unknown_car_name_or_file(capsys, arg, expect):
     code, out, err = _cli(["car", "info", arg], capsys)

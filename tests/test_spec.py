@@ -180,15 +180,16 @@ def test_relative_track_path_is_relative_to_the_study(tmp_path):
 def test_reference_study_is_table_5():
     path = REPO / "studies" / "reference.toml"
     study = resolve_study(load_study(path), path)
-    assert study.name == "reference" and study.track.name == "marrakesh"
+    # The calibrated circuit and car (docs/correlation.md): Marrakesh with the fitted width, gen2 fitted.
+    assert study.name == "reference" and study.track.name == "marrakesh-fit"
     assert [c.case_id for c in study.cases] == ["ref1", "ref2"]
     ref1, ref2 = (c.conditions for c in study.cases)
     assert (ref1.power_limit_kw, ref2.power_limit_kw) == (200.0, 250.0)
     for cond in (ref1, ref2):
         assert cond.energy_cap_kwh is None and cond.delta_t_cap_k is None and cond.lap_time_max_s is None
         assert cond.t_ambient_c == 25.0 and cond.t_batt0_c == 25.0 and cond.soc0 == 1.0
-        assert cond.resistance_scale == 1.0
-    assert study.cases[0].car.name == "gen2"
+        assert cond.resistance_scale == study.cases[0].car.battery.resistance_scale   # the car's fitted scale
+    assert study.cases[0].car.name == "gen2-fit"
     assert study.mesh == Mesh()
 
 

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fe_strategy.data.toml_writer import write_atomic
+
 __all__ = ["render_calibration", "write_calibration_report"]
 
 
@@ -116,7 +118,6 @@ def render_calibration(result) -> str:
 def write_calibration_report(result, path: str | Path | None = None) -> Path:
     """Write the report (default: the result's ``report_path``, beside the record); returns its path."""
     path = Path(path) if path is not None else Path(result.report_path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(render_calibration(result))
+    write_atomic(path, render_calibration(result))
     result.report_path = path
     return path

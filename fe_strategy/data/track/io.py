@@ -375,7 +375,7 @@ def write_offset_sidecar(source: Path, target: Path, offset_m: float, reason: st
     The copy names the same data (and licence) file, by a path relative to the new sidecar's folder or an
     absolute one; an offset the source already has is added to (the calibration solved on top of it).  The
     width becomes ``status = "calibrated"`` with ``reason`` (the previous width's reason kept after it)."""
-    from fe_strategy.data.toml_writer import dumps
+    from fe_strategy.data.toml_writer import dumps, write_atomic
 
     source, target = Path(source), Path(target)
     sidecar = read_sidecar(source)
@@ -393,6 +393,6 @@ def write_offset_sidecar(source: Path, target: Path, offset_m: float, reason: st
     doc = {**{k: v for k, v in doc.items() if k != "width"}, "width": width}
     target.parent.mkdir(parents=True, exist_ok=True)
     header = f"Written by fe-strategy from {source} with a calibrated width offset (docs/tracks.md)."
-    target.write_text(dumps(doc, header))
+    write_atomic(target, dumps(doc, header))
     read_sidecar(target)  # what we wrote must read back
     return target

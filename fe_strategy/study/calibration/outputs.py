@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from fe_strategy.data.cars import Car
-from fe_strategy.data.toml_writer import dumps
+from fe_strategy.data.toml_writer import dumps, write_atomic
 from fe_strategy.data.track import track_sidecar, write_offset_sidecar
 from fe_strategy.model.parameters import fitted_car
 
@@ -35,8 +35,7 @@ def write_fitted_car(car: Car, values: dict[str, float], source: str, path: Path
     header = (f"{car.name} with fitted values ({source}).\n"
               f"Written by fe-strategy calibrate; the other values are {car.name}'s.")
     text = car_toml(fitted, path.stem, f"{car.name} with {listed} ({source})", header)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
+    write_atomic(path, text)
     return path
 
 
