@@ -70,11 +70,15 @@ def one(track_ref: str, car_name: str, intervals: int | None) -> dict:
 
 
 def table(lines: list[dict]) -> str:
-    head = ("| circuit | length [km] | cold: iterations (stages) | cold [s] | warm at 90 % energy: iterations | "
+    head = ("| circuit | length [km] | cold: iterations (per start: guess stage + full) | cold [s] | "
+            "warm at 90 % energy: iterations | "
             "warm [s] | lap [s] | peak memory [MB] |\n|---|---|---|---|---|---|---|---|")
     rows = []
     for r in lines:
-        stages = " + ".join(f"{s['stage']} {s['iterations']}" for s in r["cold_stages"])
+        by_start: dict[str, list[str]] = {}
+        for st in r["cold_stages"]:
+            by_start.setdefault(st["start"] or "-", []).append(str(st["iterations"]))
+        stages = "; ".join(f"{start} {' + '.join(its)}" for start, its in by_start.items())
         rows.append(f"| {r['track']} | {r['length_m'] / 1000:.3f} | {r['cold_iterations']} ({stages}) | "
                     f"{r['cold_s']} | {r['warm_iterations']} | {r['warm_s']} | {r['lap_time_s']} | "
                     f"{r['peak_rss_mb']:.0f} |")
