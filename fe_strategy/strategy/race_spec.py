@@ -18,12 +18,12 @@ in docs/race-strategy.md.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from fe_strategy.data.toml_file import read_toml_file
 from fe_strategy.errors import UserError
 from fe_strategy.study.spec import STUDY_NAME_RE, _validation_error
 
@@ -158,17 +158,8 @@ class RaceSpec(_Strict):
 
 def load_race(path: str | Path) -> RaceSpec:
     """Read and validate a race TOML file (one-line UserError on any problem)."""
+    data = read_toml_file(path, "race", UserError)
     path = Path(path)
-    if not path.exists():
-        raise UserError(f"{path}: race file not found")
-    if path.is_dir():
-        raise UserError(f"{path}: is a directory; give a race .toml file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: not valid TOML ({exc})") from None
     return parse_race(data, path)
 
 

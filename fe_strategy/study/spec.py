@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -32,6 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
 
 from fe_strategy.data.cars import Car, load_car
+from fe_strategy.data.toml_file import read_toml_file
 from fe_strategy.data.track import Track, load_track
 from fe_strategy.errors import ConditionsError, OptionError, SpecError, UserError
 from fe_strategy.ocp.conditions import (
@@ -250,19 +250,8 @@ def load_study(path: str | Path, require_cases: bool = True) -> StudySpec:
     """Read and validate a study TOML file (UserError, one line, on any problem).
 
     ``require_cases=False``: a study of [defaults] alone is fine (a sweep makes the cases)."""
+    data = read_toml_file(path, "study", SpecError)
     path = Path(path)
-    if not path.exists():
-        raise SpecError(f"{path}: study file not found")
-    if path.is_dir():
-        raise SpecError(f"{path}: is a directory; give a study .toml file")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{path}: not valid TOML ({exc})") from None
     return parse_study(data, path, require_cases)
 
 

@@ -29,7 +29,6 @@ file and the field (``SpecError``), before anything is solved.  The format is in
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -38,6 +37,7 @@ import numpy as np
 from pydantic import Field, ValidationError, field_validator
 
 from fe_strategy.data.cars import Car, load_car
+from fe_strategy.data.toml_file import read_toml_file
 from fe_strategy.data.track import Track, load_track
 from fe_strategy.errors import ConditionsError, SpecError, UserError
 from fe_strategy.model.parameters import base_values
@@ -146,17 +146,8 @@ class CalibrationSpec(_Strict):
 
 def load_calibration(path: str | Path) -> CalibrationSpec:
     """Read and validate a calibration TOML file (one-line SpecError on any problem)."""
+    data = read_toml_file(path, "calibration", SpecError)
     path = Path(path)
-    if not path.exists():
-        raise SpecError(f"{path}: calibration file not found")
-    if path.is_dir():
-        raise SpecError(f"{path}: is a directory; give a calibration .toml file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{path}: not valid TOML ({exc})") from None
     return parse_calibration(data, path)
 
 
