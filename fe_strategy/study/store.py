@@ -408,6 +408,23 @@ def _umask() -> int:
     return mask
 
 
+def new_file_mode() -> int:
+    """The mode a plain new file gets here (mkstemp's files are owner-only)."""
+    return 0o666 & ~_umask()
+
+
+def temp_file_beside(path: Path, what: str) -> Path:
+    """An empty temporary file in ``path``'s folder (so that ``os.replace`` onto ``path`` is an atomic
+    rename); a folder that cannot be written is one line naming ``what``."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write {what} ({exc.strerror})") from None
+    os.close(fd)
+    return Path(tmp_name)
+
+
 @contextmanager
 def atomic_update(path: str | Path, study_name: str | None = None):
     """Yield a writable h5py.File holding a copy of ``path``'s contents; on success it replaces ``path``.
@@ -421,17 +438,11 @@ def atomic_update(path: str | Path, study_name: str | None = None):
 
     path = Path(path)
     exists = check_results_file(path, must_exist=False)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write the results file ({exc.strerror})") from None
-    os.close(fd)
-    tmp = Path(tmp_name)
+    tmp = temp_file_beside(path, "the results file")
     try:
         # mkstemp makes the file owner-only; a results file gets the mode a plain new file would (or keeps
         # the existing file's).
-        os.chmod(tmp, stat.S_IMODE(path.stat().st_mode) if exists else 0o666 & ~_umask())
+        os.chmod(tmp, stat.S_IMODE(path.stat().st_mode) if exists else new_file_mode())
         with h5py.File(tmp, "w") as dst:
             if exists:
                 with h5py.File(path, "r") as src:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import numpy as np
 from fe_strategy.errors import UserError
 from fe_strategy.study.calibration.evaluate import SolveOutcome
 from fe_strategy.study.calibration.spec import LAP_QUANTITY_UNITS
+from fe_strategy.study.store import new_file_mode, temp_file_beside
 from fe_strategy.version import __version__
 
 __all__ = ["FORMAT", "EvaluationRow", "check_record_file", "read_record", "write_record"]
@@ -107,13 +107,7 @@ def write_record(path: Path, *, name: str, spec_json: str, names: list[str], cas
     import h5py
 
     path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write the calibration record ({exc.strerror})") from None
-    os.close(fd)
-    tmp = Path(tmp_name)
+    tmp = temp_file_beside(path, "the calibration record")
     try:
         with h5py.File(tmp, "w") as f:
             f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
@@ -124,18 +118,12 @@ def write_record(path: Path, *, name: str, spec_json: str, names: list[str], cas
                 f.create_group("result").attrs["result_json"] = json.dumps(result, default=str)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, new_file_mode())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def read_record(path: Path) -> dict:
