@@ -215,7 +215,7 @@ def _sensitivity_table(summ) -> Table:
         raise UserError(f"case {summ.case_id!r}: no sensitivities (status {summ.status}"
                         + ("" if summ.ok else f": {summ.message}") + "; a solved lap carries them)")
     for name, value, unit, effect, change in rows:
-        table.add_row(name, f"{value:.6g}", escape(unit), escape(change), f"{effect:+.4f}")
+        table.add_row(name, f"{value + 0.0:.6g}", escape(unit), escape(change), f"{effect + 0.0:+.4f}")
     return table
 
 
