@@ -268,3 +268,39 @@ def test_a_results_file_gets_the_mode_of_a_plain_new_file(tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "m.h5").stat().st_mode) == 0o644
+
+
+def test_show_sensitivity_round_trips_and_sorts_by_the_effect_of_a_typical_change(cli, fake_problem, write_study,
+                                                                                  tmp_path):
+    """Each solved case keeps its lap-time sensitivities in the file: `show --json` gives the solve's own
+    numbers with their units, `show --case ID --sensitivity` lists them largest effect of a typical
+    change first; a case without a lap has none, said in one line."""
+    from fe_strategy.ocp.sensitivity import BY_NAME, SENSITIVITY_UNITS
+
+    study = write_study(CASES, name="sens")
+    out = tmp_path / "sens.h5"
+    code, _, err = cli("solve", study, "--out", out)
+    assert code == 0, err
+    direct = direct_solutions(fake_problem, study)
+    failed = tmp_path / "failed.h5"
+    fake_problem.fail_when = staticmethod(lambda c: ("failed", "synthetic failure") if c.resistance_scale == 1.2
+                                          else None)
+    cli("solve", study, "--out", failed)
+    code, _, err = cli("show", failed, "--case", "hot", "--sensitivity")
+    assert code == 2 and err.count("\n") == 1 and "no sensitivities" in err and "failed" in err
+    code, stdout, err = cli("show", out, "--json")
+    assert code == 0, err
+    for row in json.loads(stdout):
+        expected = direct[row["case_id"]].sensitivity
+        assert set(row["sensitivity"]) == set(SENSITIVITY_UNITS) == set(expected)
+        for name, item in row["sensitivity"].items():
+            assert item == {"value": pytest.approx(expected[name], rel=1e-12, abs=1e-15),
+                            "unit": SENSITIVITY_UNITS[name]}
+    code, stdout, err = cli("show", out, "--case", "ref1", "--sensitivity")
+    assert code == 0, err
+    effects = {n: abs(v * BY_NAME[n].typical_change) for n, v in direct["ref1"].sensitivity.items()}
+    listed = [line.split()[1] for line in stdout.splitlines() if line.split()[1:2] and line.split()[1] in effects]
+    assert listed == sorted(effects, key=lambda n: -effects[n])
+    assert direct["ref1"].sensitivity["mass_kg"] > 0    # the fake's lap gets slower with mass
+    code, _, err = cli("show", out, "--sensitivity")
+    assert code == 2 and err.count("\n") == 1 and "--case" in err
