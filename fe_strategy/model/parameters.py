@@ -66,9 +66,7 @@ BATTERY_SCALE_FIELDS = {"resistance_scale": "battery.resistance_scale", "cooling
 def base_values(car: Car) -> dict[str, float]:
     """The car's value of every correlation parameter (and of the two battery scales)."""
     out = {p.name: float(p.base(car)) for p in MODEL_PARAMETERS}
-    out["resistance_scale"] = float(car.battery.resistance_scale)
-    out["cooling_scale"] = float(car.cooling.cooling_scale)
-    return out
+    return {**out, **{name: car.value(field) for name, field in BATTERY_SCALE_FIELDS.items()}}
 
 
 def _field_updates(car: Car, values: dict) -> dict[str, object]:

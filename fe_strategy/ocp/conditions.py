@@ -46,6 +46,12 @@ class ConditionInfo:
     limit: bool = False                   # a limit: "none" is its loosest value and a lower value is tighter
     model_parameter: bool = False         # a car value the model reads (fe_strategy.model.parameters)
 
+    def in_range(self, value: float) -> bool:
+        """Whether a number lies within [low, high] (or (low, high]); NaN never does."""
+        below = self.low is not None and (value <= self.low if self.low_open else value < self.low)
+        above = self.high is not None and value > self.high
+        return not (below or above or value != value)
+
 
 def _condition(default: Any, **info) -> Any:
     return field(default=default, metadata={"condition": ConditionInfo(**info)})
@@ -134,9 +140,7 @@ class LapConditions:
                 continue
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ConditionsError(f.name, value, info.allowed)
-            below = info.low is not None and (value <= info.low if info.low_open else value < info.low)
-            above = info.high is not None and value > info.high
-            if below or above or value != value:
+            if not info.in_range(value):
                 raise ConditionsError(f.name, value, info.allowed)
 
     @property

@@ -190,8 +190,7 @@ def _check_free(spec: CalibrationSpec, path) -> None:
         info = CONDITION_INFO[p.name]
         for bound in ("low", "high"):
             value = getattr(p, bound)
-            below = info.low is not None and (value <= info.low if info.low_open else value < info.low)
-            if below or (info.high is not None and value > info.high):
+            if not info.in_range(value):
                 raise SpecError(f"{where}: {bound} = {value:g}: outside what {p.name} allows; allowed: {info.allowed}")
         if not p.low < p.high:
             raise SpecError(f"{where}: low = {p.low:g} is not below high = {p.high:g}; give low < high")
