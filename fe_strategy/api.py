@@ -1,7 +1,7 @@
 """The curated Python API: a lap of one car on one circuit, solved and swept as the CLI does.
 
     import fe_strategy as fe
-    lap = fe.Lap(fe.load_track("marrakesh"), fe.load_car("gen2"))
+    lap = fe.Lap(fe.load_track("marrakesh"), fe.load_car("gen2"))   # or fe.Lap("marrakesh", "gen2")
     sol = lap.solve(fe.Conditions(power_mode="race", energy_cap_kwh=1.6))
     print(sol.lap_time_s, sol.energy_kwh, sol["u"].max())
     sweep = lap.sweep(energy_cap_kwh=[2.0, 1.8, 1.6])      # the study runner's warm chains
@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fe_strategy.data.arguments import as_car, as_track
 from fe_strategy.data.cars import Car
 from fe_strategy.data.track import Track
 from fe_strategy.errors import OptionError
@@ -64,11 +65,14 @@ class SweepResult:
 
 
 class Lap:
-    """One car on one circuit on one mesh (and phase layout): solve it, or sweep a condition."""
+    """One car on one circuit on one mesh (and phase layout): solve it, or sweep a condition.
 
-    def __init__(self, track: Track, car: Car, mesh: Mesh | None = None, phases: list[Phase] | None = None,
-                 options: SolverOptions | None = None):
-        self.track, self.car = track, car
+    ``track`` and ``car``: a Track and a Car, or a shipped name or a path each (loaded with ``load_track`` and
+    ``load_car``, as a study file's are); anything else is an OptionError naming the argument."""
+
+    def __init__(self, track: Track | str | Path, car: Car | str | Path, mesh: Mesh | None = None,
+                 phases: list[Phase] | None = None, options: SolverOptions | None = None):
+        self.track, self.car = as_track(track), as_car(car)
         self.mesh = mesh or Mesh()
         self.phases = tuple(phases or ())
         self.options = options

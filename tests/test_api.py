@@ -53,6 +53,42 @@ def test_a_power_mode_is_resolved_with_the_car_and_a_bad_condition_is_a_value_er
         fe.Conditions(power_mode="sprint")
 
 
+def test_a_lap_takes_the_track_and_car_by_shipped_name_or_path_as_a_study_file_does():
+    track, car = fe.load_track("test_circuit"), fe.load_car("gen2")
+    circuits = Path(fe.__file__).resolve().parent / "data" / "circuits"
+    cars = Path(fe.__file__).resolve().parent / "data" / "cars"
+    for track_arg, car_arg in (("test_circuit", "gen2"), (circuits / "test_circuit.toml", cars / "gen2.toml"),
+                               (str(circuits / "test_circuit.toml"), str(cars / "gen2.toml")), (track, car)):
+        lap = fe.Lap(track_arg, car_arg, mesh=fe.Mesh(intervals=20))
+        assert lap.track == track and isinstance(lap.track, fe.Track)
+        assert isinstance(lap.car, fe.Car) and lap.car.model_dump(exclude={"path"}) == car.model_dump(exclude={"path"})
+        assert lap._problem is None                      # naming them loads them; nothing is built or solved
+    assert fe.Lap(track, car).car is car                 # an object passes through as it is
+    problem = fe.LapProblem("test_circuit", "gen2", fe.Mesh(intervals=8))   # the same for the NLP's class
+    assert problem.track == track and problem.car == car and problem.builds == 0
+
+
+@pytest.mark.parametrize(("track", "car", "argument", "says"), [
+    ("marakesh", "gen2", "track", r"track: 'marakesh' is not a shipped circuit \(fe-strategy track list\) or a "
+                                  r"track file; did you mean 'marrakesh'\?"),
+    ("test_circuit", "gen9x", "car", r"car: 'gen9x' is not a shipped car \(fe-strategy car list\) or a car .toml"),
+    ("no_such_dir/circuit.csv", "gen2", "track", r"track: no_such_dir/circuit.csv: file not found"),
+    ("test_circuit", Path("no_such_car.toml"), "car", r"car: no_such_car.toml: car file not found"),
+    (3010.1, "gen2", "track", r"track: 3010.1 is not a track; give a shipped circuit name .* or a Track "
+                              r"\(fe.load_track\)"),
+    ("test_circuit", None, "car", r"car: None is not a car; give a shipped car name"),
+    ("gen2", "test_circuit", "track", r"track: 'gen2' is not a shipped circuit"),
+], ids=["misspelt-track", "unknown-car", "missing-track-file", "missing-car-file", "number", "none", "swapped"])
+def test_a_bad_track_or_car_is_one_line_naming_the_argument_not_a_failure_in_the_solve(track, car, argument, says):
+    for cls in (fe.Lap, fe.LapProblem):
+        with pytest.raises(fe.OptionError, match=f"^{says}") as info:
+            cls(track, car)
+        assert info.value.name == argument and "\n" not in str(info.value)
+    swapped = fe.load_car("gen2")
+    with pytest.raises(fe.OptionError, match=r"^track: a Car \('gen2'\) is not a track"):
+        fe.Lap(swapped, "gen2")
+
+
 def test_an_unknown_channel_is_a_key_error_naming_the_channels(fake_problem):
     track, car = fe.load_track("test_circuit"), fe.load_car("gen2")
     lap = fe.Lap(track, car, mesh=fe.Mesh(intervals=20))

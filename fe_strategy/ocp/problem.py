@@ -1,17 +1,22 @@
 """The minimum-lap-time optimal control problem (paper sec. 3), built once and re-solved.
 
-``LapProblem(track, car, mesh, phases)`` holds the lap's node grid and the track and phase data at
-its nodes, and builds each NLP it needs once (``transcription``: one per model variant and start);
-``solve(conditions, warm_start)`` re-solves them for new conditions, which enter as NLP parameters or
-bounds, so nothing is rebuilt.  How a solve proceeds (presolve, cold homotopy, warm start, fallbacks)
-is ``fe_strategy.ocp.policy``; the NLP itself is ``fe_strategy.ocp.transcription``.
+``LapProblem(track, car, mesh, phases)`` (track and car: the objects, or shipped names or paths) holds the
+lap's node grid and the track and phase data at its nodes, and builds each NLP it needs once
+(``transcription``: one per model variant and start); ``solve(conditions, warm_start)`` re-solves them
+for new conditions, which enter as NLP parameters or bounds, so nothing is rebuilt.  How a solve
+proceeds (presolve, cold homotopy, warm start, fallbacks) is ``fe_strategy.ocp.policy``; the NLP itself
+is ``fe_strategy.ocp.transcription``.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from fe_strategy.data.arguments import as_car, as_track
 from fe_strategy.data.cars import Car
+from fe_strategy.data.track import Track
 from fe_strategy.ocp import policy
 from fe_strategy.ocp.collocation import NodeGrid
 from fe_strategy.ocp.conditions import LapConditions, Phase
@@ -27,10 +32,10 @@ __all__ = ["LapConditions", "LapProblem", "Phase", "SolverOptions"]
 class LapProblem:
     """The lap OCP for one (track, car, mesh, phase layout), built once and re-solved."""
 
-    def __init__(self, track, car: Car, mesh: Mesh | None = None, phases: list[Phase] | None = None,
-                 options: SolverOptions | None = None):
-        self.track = track
-        self.car = car
+    def __init__(self, track: Track | str | Path, car: Car | str | Path, mesh: Mesh | None = None,
+                 phases: list[Phase] | None = None, options: SolverOptions | None = None):
+        self.track = track = as_track(track)
+        self.car = as_car(car)
         self.mesh = mesh or Mesh()
         self.phases = list(phases or [])
         self.options = options or SolverOptions()
