@@ -125,3 +125,50 @@ def test_the_walk_sees_imports_inside_functions(tmp_path):
     src = tmp_path / "m.py"
     src.write_text("def f():\n    from fe_strategy.cli import main\n    return main\n")
     assert imports_of("fe_strategy.model.m", src, module_names()) == [("fe_strategy.cli", 2)]
+
+
+def private_imports(module: str, path: Path, known: dict[str, Path]) -> list[tuple[str, str, int]]:
+    """(fe_strategy module, ``_name`` imported from it, line) for every ``from ... import _name`` of the file
+    (dunder names such as ``__version__`` are public)."""
+    tree = ast.parse(path.read_text(), str(path))
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    found = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.ImportFrom):
+            continue
+        base = node.module or ""
+        if node.level:
+            anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+            base = ".".join(anchor + ([base] if base else []))
+        if base != "fe_strategy" and not base.startswith("fe_strategy."):
+            continue
+        found += [(base, alias.name, node.lineno) for alias in node.names
+                  if alias.name.startswith("_") and not alias.name.startswith("__")]
+    return found
+
+
+# The study package (and what reads it) shares its file-reading helpers through public names
+# (fe_strategy.study.reading), never through another module's private ones.  Elsewhere (cli, plots) the
+# private imports are not checked yet.
+CHECKED_PACKAGE = "fe_strategy.study"
+
+
+def in_checked_package(module: str) -> bool:
+    return module == CHECKED_PACKAGE or module.startswith(CHECKED_PACKAGE + ".")
+
+
+def test_no_private_name_is_imported_into_or_out_of_the_study_package():
+    known = module_names()
+    bad = [f"{module}:{line} imports {name} from {target}"
+           for module, path in known.items()
+           for target, name, line in private_imports(module, path, known)
+           if target != module and (in_checked_package(module) or in_checked_package(target))]
+    assert not bad, "private names imported from another module (give them public names):\n" + "\n".join(bad)
+
+
+def test_the_private_import_walk_sees_relative_and_late_imports(tmp_path):
+    src = tmp_path / "m.py"
+    src.write_text("from fe_strategy.version import __version__\nfrom .spec import CaseFields, _merge\n"
+                   "def f():\n    from fe_strategy.study.spec import _ref\n    return _ref\n")
+    assert private_imports("fe_strategy.study.m", src, module_names()) == [
+        ("fe_strategy.study.spec", "_merge", 2), ("fe_strategy.study.spec", "_ref", 4)]

@@ -21,11 +21,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from fe_strategy.data.toml_file import read_toml_file
 from fe_strategy.errors import UserError
-from fe_strategy.study.spec import STUDY_NAME_RE, _validation_error
+from fe_strategy.study.reading import StrictModel, validation_error
+from fe_strategy.study.spec import STUDY_NAME_RE
 
 __all__ = ["AttackSpec", "DPSpec", "EventSpec", "FanboostSpec", "FastChargeSpec", "RaceRules", "RaceSpec",
            "SurrogateSpec", "load_race", "parse_race"]
@@ -35,11 +36,7 @@ def _f(default: Any, doc: str, allowed: str, **kw) -> Any:
     return Field(default=default, description=doc, json_schema_extra={"allowed": allowed}, **kw)
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
-
-
-class RaceRules(_Strict):
+class RaceRules(StrictModel):
     duration_min: float = _f(45.0, "race length before the final lap(s), min", "a number in (0, 300] min",
                              gt=0, le=300)
     extra_laps: int = _f(1, "laps after the first line crossing after the duration (1: '45 min + 1 lap')",
@@ -57,7 +54,7 @@ class RaceRules(_Strict):
     t_ambient_c: float = _f(25.0, "ambient air temperature, degC", "a number in [-20, 60] degC", ge=-20, le=60)
 
 
-class AttackSpec(_Strict):
+class AttackSpec(StrictModel):
     activations: int = _f(2, "attack-mode activations", "a whole number in [0, 5]", ge=0, le=5)
     minutes: float = _f(4.0, "length of one activation, min", "a number in (0, 20] min", gt=0, le=20)
     power_kw: float | None = _f(None, "attack-mode RESS power, kW (default: the car's attack mode)",
@@ -67,21 +64,21 @@ class AttackSpec(_Strict):
     mandatory: bool = _f(False, "every activation must be used", "true or false")
 
 
-class FanboostSpec(_Strict):
+class FanboostSpec(StrictModel):
     energy_kj: float = _f(100.0, "extra energy usable on the boosted lap, kJ", "a number in (0, 1000] kJ", gt=0,
                           le=1000)
     power_gain_kw: float = _f(45.0, "power-limit increase while boosting, kW (40-50 in Gen2)",
                               "a number in (0, 200] kW", gt=0, le=200)
 
 
-class FastChargeSpec(_Strict):
+class FastChargeSpec(StrictModel):
     energy_kwh: float = _f(4.0, "energy added by the stop, kWh", "a number in (0, 50] kWh", gt=0, le=50)
     time_s: float = _f(30.0, "time the stop costs, s", "a number in (0, 600] s", gt=0, le=600)
     power_kw: float = _f(600.0, "charging power, kW (heat in the pack during the stop)", "a number in (0, 2000] kW",
                          gt=0, le=2000)
 
 
-class EventSpec(_Strict):
+class EventSpec(StrictModel):
     kind: Literal["fcy", "safety_car"] = _f("fcy", "full-course yellow or safety car", "fcy or safety_car")
     start_lap: int = Field(description="first lap under the event", ge=1, le=200,
                            json_schema_extra={"allowed": "a whole number in [1, 200]"})
@@ -93,7 +90,7 @@ class EventSpec(_Strict):
                                  "a number in (0, 250] km/h", gt=0, le=250)
 
 
-class SurrogateSpec(_Strict):
+class SurrogateSpec(StrictModel):
     energy_caps_kwh: list[float] = _f([1.2, 1.35, 1.5, 1.65, 1.8, 1.95, 2.1], "energy caps per lap, kWh",
                                       "a list of numbers in (0, 100] kWh")
     modes: list[Literal["race", "attack"]] = _f(["race", "attack"], "power modes", "a list of race, attack")
@@ -127,7 +124,7 @@ class SurrogateSpec(_Strict):
         return self
 
 
-class DPSpec(_Strict):
+class DPSpec(StrictModel):
     energy_step_kwh: float = _f(0.05, "energy grid of the DP (state and decision), kWh",
                                 "a number in [0.001, 0.5] kWh", ge=0.001, le=0.5)
     temperature_step_k: float = _f(1.0, "battery temperature grid of the DP, K", "a number in [0.05, 5] K",
@@ -136,7 +133,7 @@ class DPSpec(_Strict):
                             "true or false")
 
 
-class RaceSpec(_Strict):
+class RaceSpec(StrictModel):
     name: str = Field(description="race name", json_schema_extra={"allowed": "1-64 letters, digits, '_.+-'"})
     description: str = _f("", "text", "text")
     track: str = Field(min_length=1, json_schema_extra={"allowed": "a shipped circuit name or a track file"})
@@ -173,7 +170,7 @@ def parse_race(data: dict, path: str | Path = "<race>") -> RaceSpec:
     try:
         spec = RaceSpec.model_validate(data)
     except ValidationError as exc:
-        raise _validation_error(path, exc, RaceSpec) from None
+        raise validation_error(path, exc, RaceSpec) from None
     if not STUDY_NAME_RE.match(spec.name):
         raise UserError(f"{path}: name = {spec.name!r}: not a valid name; allowed: 1-64 letters, digits, '_.+-'")
     r = spec.race

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
+from pydantic import Field, ValidationError, create_model, field_validator
 
 from fe_strategy.data.cars import Car, load_car
 from fe_strategy.data.toml_file import read_toml_file
@@ -43,6 +43,7 @@ from fe_strategy.ocp.conditions import (
     Phase,
 )
 from fe_strategy.ocp.mesh import Mesh
+from fe_strategy.study.reading import StrictModel, merge_case_fields, resolve_ref, validation_error
 
 __all__ = [
     "CASE_FIELDS", "POWER_MODES", "CaseFields", "CaseSpec", "MeshSpec", "PhaseSpec", "ResolvedCase",
@@ -68,11 +69,6 @@ def _none_word(value: Any) -> Any:
     if isinstance(value, str) and value.strip().lower() in NONE_WORDS:
         return None
     return value
-
-
-class _Strict(BaseModel):
-    # strict: "1.5" (a string) or true are not numbers; allow_inf_nan: no silent nan/inf caps.
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
 
 
 def _case_field(info: ConditionInfo, annotation: Any) -> tuple[Any, Any]:
@@ -102,7 +98,7 @@ def _allow_none_word(cls, value: Any) -> Any:
 #: The fields a case (or [defaults], or a [grid] entry) may set; None: not given here.  Derived from
 #: LapConditions (the one declaration of the conditions) plus the case's car.
 CaseFields = create_model(
-    "CaseFields", __base__=_Strict, __doc__="The fields a case (or [defaults], or a [grid] entry) may set.",
+    "CaseFields", __base__=StrictModel, __doc__="The fields a case (or [defaults], or a [grid] entry) may set.",
     __validators__={"allow_none_word": field_validator(*_NONE_WORD_FIELDS, mode="before")(_allow_none_word)},
     **_CASE_FIELD_DEFS)
 
@@ -127,14 +123,14 @@ class CaseSpec(CaseFields):
         return value
 
 
-class MeshSpec(_Strict):
+class MeshSpec(StrictModel):
     intervals: int | None = _f("mesh intervals over the lap (default: Mesh() of fe_strategy.ocp.mesh)",
                                "a whole number in [8, 20000]", ge=8, le=20000)
     degree: int | None = _f("collocation degree per interval (default: Mesh())", "a whole number in [1, 9]",
                             ge=1, le=9)
 
 
-class PhaseSpec(_Strict):
+class PhaseSpec(StrictModel):
     s_start_m: float = Field(description="phase start along the centreline, m", ge=0,
                              json_schema_extra={"allowed": "a distance >= 0 m, below s_end_m"})
     s_end_m: float = Field(description="phase end, m", gt=0,
@@ -149,7 +145,7 @@ class PhaseSpec(_Strict):
     name: str = Field(default="", description="label", json_schema_extra={"allowed": "text"})
 
 
-class StudySpec(_Strict):
+class StudySpec(StrictModel):
     name: str = Field(description="study name (default output results/<name>.h5)", json_schema_extra={
         "allowed": "1-64 letters, digits, '_', '.', '+', '-'"})
     description: str = Field(default="", json_schema_extra={"allowed": "text"})
@@ -179,73 +175,6 @@ class StudySpec(_Strict):
 # Reading and validating
 
 
-def _allowed(model: type[BaseModel], name: str) -> str | None:
-    info = model.model_fields.get(name)
-    extra = (info.json_schema_extra if info is not None else None) or {}
-    return extra.get("allowed") if isinstance(extra, dict) else None
-
-
-def _model_at(model: type[BaseModel], loc: tuple) -> tuple[type[BaseModel], str]:
-    """The model and field a pydantic error location points at (for the 'allowed' text)."""
-    current: type[BaseModel] = model
-    name = ""
-    for part in loc:
-        if not isinstance(part, str):
-            continue
-        info = current.model_fields.get(part)
-        if info is None:
-            return current, part
-        name = part
-        ann = info.annotation
-        sub = getattr(ann, "__args__", None)
-        for cand in (ann, *(sub or ())):
-            if isinstance(cand, type) and issubclass(cand, BaseModel):
-                current, name = cand, part
-                break
-    return current, name
-
-
-def _format_loc(loc: tuple, prefix: str = "") -> str:
-    out = prefix
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif part in ("float", "int", "str", "literal['race','attack','qualifying']", "function-before"):
-            continue  # union branches pydantic adds to the location
-        else:
-            out += ("." if out else "") + str(part)
-    return out
-
-
-def _validation_error(path: Path | str, exc: ValidationError, model: type[BaseModel], where: str = "",
-                      loc_start: int = 0) -> UserError:
-    """One line naming the file, the field, the value and what is allowed.
-
-    ``where`` replaces the first ``loc_start`` parts of the error location (e.g. ``cases[1] (id 'ref2')``).
-    """
-    err = exc.errors()[0]
-    loc = tuple(err["loc"])
-    rest = _format_loc(loc[loc_start:])
-    if where and rest:
-        # "cases[2] (id 'x'): soc0", but "cases[2].id" and "grid.soc0[1]" without a label.
-        where = f"{where}: {rest}" if where.endswith(")") else f"{where}.{rest}"
-    else:
-        where = where or rest
-    sub_model, name = _model_at(model, loc)
-    if err["type"] == "extra_forbidden":
-        known = ", ".join(k for k in sub_model.model_fields)
-        return SpecError(f"{path}: {where}: unknown key; allowed keys here: {known}")
-    if err["type"] == "missing":
-        allowed = _allowed(sub_model, name)
-        return SpecError(f"{path}: {where}: required but missing" + (f"; give {allowed}" if allowed else ""))
-    msg = str(err["msg"]).removeprefix("Value error, ")
-    msg = msg[:1].lower() + msg[1:]
-    value = err.get("input")
-    shown = f" = {value!r}" if not isinstance(value, dict | list) else ""
-    allowed = _allowed(sub_model, name)
-    return SpecError(f"{path}: {where}{shown}: {msg}" + (f"; allowed: {allowed}" if allowed else ""))
-
-
 def load_study(path: str | Path, require_cases: bool = True) -> StudySpec:
     """Read and validate a study TOML file (UserError, one line, on any problem).
 
@@ -272,8 +201,8 @@ def parse_study(data: dict, path: str | Path = "<study>", require_cases: bool = 
                     loc[2] not in ("id", "name") else ""
             except (KeyError, IndexError, TypeError):
                 pass
-            raise _validation_error(path, exc, StudySpec, where, loc_start=2) from None
-        raise _validation_error(path, exc, StudySpec) from None
+            raise validation_error(path, exc, StudySpec, where, loc_start=2) from None
+        raise validation_error(path, exc, StudySpec) from None
     _check_grid(spec, path)
     for i, ph in enumerate(spec.phases):
         where = f"{path}: phases[{i}]" + (f" ({ph.name!r})" if ph.name else "")
@@ -305,12 +234,14 @@ def _check_grid(spec: StudySpec, path) -> None:
             try:
                 CaseFields.model_validate({key: value})
             except ValidationError as exc:
-                raise _validation_error(path, exc, CaseFields, f"grid.{key}[{j}]", loc_start=1) from None
+                raise validation_error(path, exc, CaseFields, f"grid.{key}[{j}]", loc_start=1) from None
     if "power_mode" in spec.grid and "power_limit_kw" in spec.grid:
         raise SpecError(f"{path}: grid: power_mode and power_limit_kw both given; give one of them")
 
 
-def _grid_value_text(key: str, value: Any) -> str:
+def grid_value_text(key: str, value: Any) -> str:
+    """One value in a generated case id: ``none``, a number in short form, a car file's name; no characters
+    a case id cannot hold."""
     if value is None or (isinstance(value, str) and value.strip().lower() in NONE_WORDS):
         return "none"
     if isinstance(value, float | int) and not isinstance(value, bool):
@@ -323,17 +254,7 @@ def _grid_value_text(key: str, value: Any) -> str:
 
 def grid_case_id(combination: dict[str, Any]) -> str:
     """A readable id for a grid case: field prefix + value, joined by '_' (e.g. ``e1.4``, ``soc0.5_e1.6``)."""
-    return "_".join(GRID_ID_PREFIX.get(k, k) + _grid_value_text(k, v) for k, v in combination.items())
-
-
-def _merge(defaults: dict[str, Any], own: dict[str, Any]) -> dict[str, Any]:
-    merged = dict(defaults)
-    # A case's own power setting replaces the defaults' (power_mode and power_limit_kw are one choice).
-    if "power_mode" in own or "power_limit_kw" in own:
-        merged.pop("power_mode", None)
-        merged.pop("power_limit_kw", None)
-    merged.update(own)
-    return merged
+    return "_".join(GRID_ID_PREFIX.get(k, k) + grid_value_text(k, v) for k, v in combination.items())
 
 
 def expand_cases(spec: StudySpec, path: str | Path = "<study>") -> list[tuple[str, dict[str, Any]]]:
@@ -344,7 +265,7 @@ def expand_cases(spec: StudySpec, path: str | Path = "<study>") -> list[tuple[st
     for case in spec.cases:
         own = case.model_dump(exclude_unset=True)
         own.pop("id", None)
-        out.append((case.id, _merge(defaults, own)))
+        out.append((case.id, merge_case_fields(defaults, own)))
     if spec.grid:
         keys = list(spec.grid)
         for values in itertools.product(*(spec.grid[k] for k in keys)):
@@ -354,7 +275,7 @@ def expand_cases(spec: StudySpec, path: str | Path = "<study>") -> list[tuple[st
                 raise SpecError(f"{path}: grid: generated case id {case_id!r} is not a valid id (1-64 letters, "
                                 "digits, '_', '.', '+', '-'); use fewer grid fields or [[cases]] with ids")
             own = CaseFields.model_validate(combo).model_dump(exclude_unset=True)
-            out.append((case_id, _merge(defaults, own)))
+            out.append((case_id, merge_case_fields(defaults, own)))
     seen: dict[str, int] = {}
     for i, (case_id, _) in enumerate(out):
         if case_id in seen:
@@ -403,17 +324,6 @@ class ResolvedStudy:
         raise KeyError(case_id)
 
 
-def _ref(value: str, base: Path | None) -> str:
-    """A shipped name stays a name; a relative path is relative to the study file's folder."""
-    p = Path(value).expanduser()
-    looks_like_path = "/" in value or "\\" in value or p.suffix != ""
-    if not looks_like_path:
-        return value
-    if not p.is_absolute() and base is not None and (base / p).exists():
-        p = base / p
-    return str(p.resolve()) if p.exists() else str(p)
-
-
 def _load_car(ref: str, overrides: dict[str, float], path, where: str):
     try:
         car = load_car(ref)
@@ -440,7 +350,7 @@ def resolve_study(spec: StudySpec, path: str | Path | None = None, mesh_interval
     path = Path(path) if path is not None else None
     shown = path if path is not None else "<study>"
     base = path.parent if path is not None else None
-    track_ref = _ref(spec.track, base)
+    track_ref = resolve_ref(spec.track, base)
     try:
         track = load_track(track_ref)
     except UserError as exc:
@@ -465,7 +375,7 @@ def resolve_study(spec: StudySpec, path: str | Path | None = None, mesh_interval
     cars: dict[str, tuple[Any, str]] = {}
 
     def car_for(ref_text: str, where: str):
-        ref = _ref(ref_text, base)
+        ref = resolve_ref(ref_text, base)
         if ref not in cars:
             cars[ref] = (_load_car(ref, dict(spec.car_overrides), shown, where), ref)
         return cars[ref]

@@ -30,16 +30,15 @@ from pydantic import ValidationError
 from fe_strategy.errors import OptionError, UserError
 from fe_strategy.ocp.conditions import CONDITION_INFO, LIMITS
 from fe_strategy.study.parallel import DaskBackend
+from fe_strategy.study.reading import merge_case_fields, validation_error
 from fe_strategy.study.runner import StudyRun, run_study
 from fe_strategy.study.spec import (
     CASE_FIELDS,
     CaseFields,
     ResolvedStudy,
-    _grid_value_text,
-    _merge,
-    _validation_error,
     expand_cases,
     grid_case_id,
+    grid_value_text,
     load_study,
     parse_study,
     resolve_study,
@@ -215,13 +214,13 @@ def _validated_case_value(parameter: str, value: Any, j: int, option: str) -> An
     try:
         checked = CaseFields.model_validate({parameter: value})
     except ValidationError as exc:
-        raise _validation_error(option, exc, CaseFields, f"{parameter}[{j}]", loc_start=1) from None
+        raise validation_error(option, exc, CaseFields, f"{parameter}[{j}]", loc_start=1) from None
     return getattr(checked, parameter)
 
 
 def _case_id(parameter: str, value: Any) -> str:
     if parameter.startswith(CAR_PREFIX):
-        return f"{parameter[len(CAR_PREFIX):]}_{_grid_value_text(parameter, value)}"
+        return f"{parameter[len(CAR_PREFIX):]}_{grid_value_text(parameter, value)}"
     return grid_case_id({parameter: value})
 
 
@@ -276,7 +275,7 @@ def _field_sweep(spec, path, parameter, values, base, mesh_intervals) -> Resolve
     cases = []
     for pos in _solve_order(parameter, values):
         own = {parameter: values[pos]}
-        cases.append({"id": _case_id(parameter, values[pos]), **_merge(base, own)})
+        cases.append({"id": _case_id(parameter, values[pos]), **merge_case_fields(base, own)})
     data = spec.model_dump(exclude_unset=True)
     data.update(cases=cases, grid={}, defaults={})
     return resolve_study(parse_study(data, path), path, mesh_intervals)

@@ -43,16 +43,8 @@ from fe_strategy.errors import ConditionsError, SpecError, UserError
 from fe_strategy.model.parameters import base_values
 from fe_strategy.ocp.conditions import CONDITION_INFO, LapConditions
 from fe_strategy.ocp.mesh import Mesh
-from fe_strategy.study.spec import (
-    CASE_ID_RE,
-    STUDY_NAME_RE,
-    CaseFields,
-    MeshSpec,
-    _merge,
-    _ref,
-    _Strict,
-    _validation_error,
-)
+from fe_strategy.study.reading import StrictModel, merge_case_fields, resolve_ref, validation_error
+from fe_strategy.study.spec import CASE_ID_RE, STUDY_NAME_RE, CaseFields, MeshSpec
 
 __all__ = [
     "FREE_PARAMETERS", "QUANTITIES", "CalibrationSpec", "FreeSpec", "ObservationSpec", "ResolvedCalibration",
@@ -80,7 +72,7 @@ def _allowed(text: str) -> dict:
     return {"allowed": text}
 
 
-class FreeSpec(_Strict):
+class FreeSpec(StrictModel):
     name: Literal[FREE_PARAMETERS] = Field(json_schema_extra=_allowed(", ".join(FREE_PARAMETERS)))
     low: float = Field(json_schema_extra=_allowed("a number below high, within what the parameter allows"))
     high: float = Field(json_schema_extra=_allowed("a number above low, within what the parameter allows"))
@@ -112,7 +104,7 @@ class ObservationSpec(CaseFields):
         return value
 
 
-class CalibrationSpec(_Strict):
+class CalibrationSpec(StrictModel):
     name: str = Field(json_schema_extra=_allowed("1-64 letters, digits, '_', '.', '+', '-'"))
     description: str = Field(default="", json_schema_extra=_allowed("text"))
     track: str = Field(min_length=1, json_schema_extra=_allowed("a shipped circuit name or a path to a track file"))
@@ -172,8 +164,8 @@ def parse_calibration(data: dict, path: str | Path = "<calibration>") -> Calibra
                 where = _where(loc[0], loc[1], data[loc[0]][loc[1]][_LABELLED[loc[0]]])
             except (KeyError, IndexError, TypeError):
                 where = f"{loc[0]}[{loc[1]}]"
-            raise _validation_error(path, exc, CalibrationSpec, where, loc_start=2) from None
-        raise _validation_error(path, exc, CalibrationSpec) from None
+            raise validation_error(path, exc, CalibrationSpec, where, loc_start=2) from None
+        raise validation_error(path, exc, CalibrationSpec) from None
     _check_free(spec, path)
     _check_observations(spec, path)
     return spec
@@ -377,9 +369,9 @@ def resolve_calibration(spec: CalibrationSpec, path: str | Path | None = None) -
     path = Path(path) if path is not None else None
     shown = path if path is not None else "<calibration>"
     base = path.parent if path is not None else None
-    track_ref = _ref(spec.track, base)
+    track_ref = resolve_ref(spec.track, base)
     track = _load("track", track_ref, shown, load_track)
-    car_ref = _ref(spec.car, base)
+    car_ref = resolve_ref(spec.car, base)
     car = _load("car", car_ref, shown, load_car)
     mesh = Mesh(**spec.mesh.model_dump(exclude_none=True))
     parameters = _parameters(spec, car, track, shown)
@@ -398,8 +390,8 @@ def resolve_calibration(spec: CalibrationSpec, path: str | Path | None = None) -
             own = obs.model_dump(exclude_unset=True)
             for key in ("id", "quantity", "value", "sd", "sector", "source"):
                 own.pop(key, None)
-            given = _merge(defaults, own)
-            ref = _ref(given.pop("car", None) or spec.car, base)
+            given = merge_case_fields(defaults, own)
+            ref = resolve_ref(given.pop("car", None) or spec.car, base)
             if ref not in refs:
                 refs[ref] = ref
                 cars[ref] = _load("car", ref, f"{where}", load_car)
