@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # MUMPS on two cores runs far faster single-threaded (no OpenMP spin in system time).
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: test test-fast lint demo bench reproduce clean
+.PHONY: test test-fast test-portable lint demo bench reproduce clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,11 @@ test: $(STAMP)
 # The fast tests alone (no real optimal-control solve): a minute or two.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# The real-solver tests on another floating-point path: CasADi's VM instead of the compiled NLP functions.
+# Run it before a submission that changes a numerical test or a solved number (docs/testing.md).
+test-portable: $(STAMP)
+	FE_STRATEGY_CODEGEN=0 $(BIN)/python -m pytest -q -m slow
 
 demo: $(STAMP)
 	$(BIN)/fe-strategy track summary --plot-dir results/tracks

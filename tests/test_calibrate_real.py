@@ -9,6 +9,12 @@ The two conditions are chosen so that mass and width act differently on them (d 
 by about a third) and so that, at this coarse mesh, a warm chain of re-solves lands on the same lap as a
 cold solve: qualifying power (250 kW) and 60 kW do not (their chains end 0.2-0.4 s away from the cold lap,
 a local optimum, docs/correlation.md).
+
+Each observed lap is the faster of a cold solve at the truth and a warm solve there from the lap at the
+start values (the study runner's best-lap rule): a single cold start lands in another local optimum on
+another floating-point path (measured: the 100 kW lap cold 43.709 s compiled, 43.758 s under CasADi's VM;
+warm from the start's lap 43.7087 s in both), and a fit to a lap its own warm chain cannot reach would
+recover the wrong mass (972 kg, docs/testing.md, "Spread across environments").
 """
 
 from __future__ import annotations
@@ -40,9 +46,17 @@ def _toml_fields(fields: dict) -> str:
     return "".join(f'{k} = "{v}"\n' if isinstance(v, str) else f"{k} = {v!r}\n" for k, v in fields.items())
 
 
+def _best_lap(problem: LapProblem, fields: dict):
+    """The faster of a cold lap at the truth and a warm one from the lap at the start values."""
+    cold = problem.solve(LapConditions(**fields, **TRUTH))
+    at_start = problem.solve(LapConditions(**fields, **START))
+    warm = problem.solve(LapConditions(**fields, **TRUTH), warm_start=at_start)
+    return min((lap for lap in (cold, warm) if lap.stats.ok), key=lambda lap: lap.lap_time_s, default=cold)
+
+
 def test_recovers_a_mass_and_a_width_offset_from_two_laps(tmp_path):
     problem = LapProblem(load_track("test_circuit"), load_car("gen2"), Mesh(intervals=INTERVALS), options=OPTIONS)
-    laps = {cid: problem.solve(LapConditions(**fields, **TRUTH)) for cid, fields in CASES.items()}
+    laps = {cid: _best_lap(problem, fields) for cid, fields in CASES.items()}
     assert all(lap.stats.ok for lap in laps.values()), {c: lap.stats.message for c, lap in laps.items()}
     observations = "".join(
         f'[[observations]]\nid = "{cid}"\n{_toml_fields(CASES[cid])}quantity = "lap_time_s"\n'

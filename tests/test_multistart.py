@@ -1,10 +1,12 @@
 """Multi-start cold solves: the homotopy runs from each start line and the fastest lap is kept.
 
-On test_circuit at 40 intervals under a 0.6 kWh cap the racing-line and centreline starts land in
-different local optima (0.2 % apart, measured on 2026-12-16; without a cap, the case this test used
-before the guess stage carried the wheels' inertia, both now find the same lap); the solve must
-keep the faster, record both, and the kept lap must be a true optimum (a warm re-solve from it stays
-there).
+On test_circuit at 40 intervals under a 0.6 kWh cap the racing-line and centreline starts have landed
+0.03-0.2 % apart, depending on the machine: whether the two starts differ is a floating-point path, not
+a property of the code (docs/testing.md, "Spread across environments").  So this test asserts only what
+holds for any pair of optima: both starts are recorded with their own homotopy, the kept lap is the
+fastest of them, the spread is theirs, and the kept lap is a true optimum (a warm re-solve from it
+stays there).  Which lap is kept when they differ is tested apart from the solver in
+tests/test_start_selection.py.
 """
 
 from __future__ import annotations
@@ -33,8 +35,7 @@ def test_every_start_is_recorded_and_the_fastest_is_kept(free):
     assert lines == list(fe.SolverOptions().cold_starts) and len(lines) >= 2
     laps = [s["lap_time_s"] for s in st.starts]
     assert all(t is not None for t in laps)
-    # Two different optima (they differ far more than the solver's tolerance), and the kept lap is the faster.
-    assert max(laps) - min(laps) > 1e-3 * min(laps)
+    # The kept lap is the fastest start's (whether or not the starts found different optima).
     assert free.lap_time_s == pytest.approx(min(laps), rel=1e-9)
     assert st.start_spread_s == pytest.approx(max(laps) - min(laps))
     # Each start ran its own homotopy: a quasi-static stage and a full stage per line.

@@ -15,6 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from tolerances import DELTA_T_REL, ENERGY_REL, LAP_TIME_REL
 
 from fe_strategy.strategy.curve_store import fit_sweep
 from fe_strategy.strategy.energy_curve import FIT_GROUP, read_fit
@@ -285,12 +286,19 @@ def test_real_sweep_on_the_test_circuit_gives_a_falling_curve(cli, write_study, 
     assert curve.domain_kwh == (0.8, 1.0) and curve.is_decreasing()
     assert np.all(np.diff(curve.lap_time_s(np.linspace(0.8, 1.0, 21))) < 0)
     print(f"real sweep: {elapsed:.1f} s wall; laps {[round(x, 3) for x in laps]}; {curve.format()}")
-    # A restructure moves no result: the sweep agrees with its snapshot to 1e-6 (a change that is meant to
-    # move results regenerates it with FE_UPDATE_SNAPSHOT=1 and says so in its commit).
+    # A restructure moves no result: the sweep agrees with its snapshot within the spread measured across
+    # environments (tests/tolerances.py; a change meant to move results regenerates it with
+    # FE_UPDATE_SNAPSHOT=1 and says so in its commit).  The fit is compared by its values at the caps: a
+    # quadratic's coefficients through three points amplify the laps' spread a hundredfold.
+    caps = np.array([0.8, 0.9, 1.0])
     got = {"lap_time_s": laps, "energy_kwh": [s[c].energy_kwh for c in ("e0.8", "e0.9", "e1")],
-           "delta_t_k": [s[c].delta_t_k for c in ("e0.8", "e0.9", "e1")], "fit": list(curve.coefficients)}
+           "delta_t_k": [s[c].delta_t_k for c in ("e0.8", "e0.9", "e1")],
+           "fit_lap_time_s": list(curve.lap_time_s(caps))}
     if os.environ.get("FE_UPDATE_SNAPSHOT"):
         SNAPSHOT.write_text(json.dumps(got, indent=1) + "\n")
     want = json.loads(SNAPSHOT.read_text())
+    rtol = {"lap_time_s": LAP_TIME_REL, "fit_lap_time_s": LAP_TIME_REL, "energy_kwh": ENERGY_REL,
+            "delta_t_k": DELTA_T_REL}
+    assert set(want) == set(rtol), "the snapshot's quantities changed: regenerate it (FE_UPDATE_SNAPSHOT=1)"
     for key, values in want.items():
-        np.testing.assert_allclose(got[key], values, rtol=1e-6, err_msg=key)
+        np.testing.assert_allclose(got[key], values, rtol=rtol[key], err_msg=key)

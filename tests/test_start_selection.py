@@ -1,0 +1,66 @@
+"""The multi-start's choice among its starts, apart from any solver path.
+
+The real-solver test (tests/test_multistart.py) asserts what holds for any pair of optima; which lap
+is kept when the starts land in different optima is asserted here, with each start's homotopy replaced
+by a stand-in that returns a known lap time, so the result cannot depend on a machine's floating-point
+path.
+"""
+
+from __future__ import annotations
+
+import types
+
+import pytest
+
+from fe_strategy.ocp import policy
+from fe_strategy.ocp.solution import SolveStage
+
+SUCCESS, FAILED = "Solve_Succeeded", "Maximum_Iterations_Exceeded"
+
+
+class _Transcription:
+    variant = "full"
+
+    def overlap_free(self, xopt) -> bool:
+        return True
+
+
+def _problem(lines):
+    return types.SimpleNamespace(options=types.SimpleNamespace(cold_starts=tuple(lines)))
+
+
+@pytest.fixture
+def outcomes(monkeypatch):
+    """Each start line's (ipopt status, lap time); the stand-in homotopy returns them."""
+    table: dict[str, tuple[str, float]] = {}
+
+    def homotopy(problem, conditions, stages, line):
+        status, lap = table[line]
+        record = SolveStage(stage="full", start=line, ipopt_status=status)
+        stages.append(record)
+        return _Transcription(), {"line": line, "lap": lap}, None, record
+
+    monkeypatch.setattr(policy, "_homotopy", homotopy)
+    monkeypatch.setattr(policy, "lap_time_s", lambda problem, tr, xopt, conditions: xopt["lap"])
+    return table
+
+
+@pytest.mark.parametrize("order", [("a", "b", "c"), ("c", "b", "a"), ("b", "c", "a")])
+def test_the_fastest_converged_start_is_kept_whatever_the_order(outcomes, order):
+    outcomes.update({"a": (SUCCESS, 40.0), "b": (SUCCESS, 39.5), "c": (FAILED, 30.0)})
+    starts: list[dict] = []
+    _, xopt, _, record = policy._cold(_problem(order), None, [], starts)
+    # The failed start is faster on paper but not a result: the fastest converged one is kept.
+    assert xopt["line"] == "b" and record.start == "b"
+    assert [s["line"] for s in starts] == list(order)
+    by_line = {s["line"]: s for s in starts}
+    assert by_line["c"]["lap_time_s"] is None and by_line["c"]["status"] == "failed"
+    assert by_line["a"]["lap_time_s"] == 40.0 and by_line["b"]["lap_time_s"] == 39.5
+
+
+def test_without_a_converged_start_the_last_is_returned_as_failed(outcomes):
+    outcomes.update({"a": (FAILED, 40.0), "b": (FAILED, 39.0)})
+    starts: list[dict] = []
+    _, xopt, _, record = policy._cold(_problem(("a", "b")), None, [], starts)
+    assert xopt["line"] == "b" and record.ipopt_status == FAILED
+    assert all(s["lap_time_s"] is None for s in starts)
