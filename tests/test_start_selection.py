@@ -25,8 +25,10 @@ class _Transcription:
         return True
 
 
-def _problem(lines):
-    return types.SimpleNamespace(options=types.SimpleNamespace(cold_starts=tuple(lines)))
+def _problem(lines, coarse=None, intervals=40):
+    return types.SimpleNamespace(options=types.SimpleNamespace(cold_starts=tuple(lines)),
+                                 mesh=types.SimpleNamespace(intervals=intervals),
+                                 coarse_problem=lambda: coarse)
 
 
 @pytest.fixture
@@ -49,18 +51,60 @@ def outcomes(monkeypatch):
 def test_the_fastest_converged_start_is_kept_whatever_the_order(outcomes, order):
     outcomes.update({"a": (SUCCESS, 40.0), "b": (SUCCESS, 39.5), "c": (FAILED, 30.0)})
     starts: list[dict] = []
-    _, xopt, _, record = policy._cold(_problem(order), None, [], starts)
+    _, xopt, _, record = policy._multistart(_problem(order), None, [], starts)
     # The failed start is faster on paper but not a result: the fastest converged one is kept.
     assert xopt["line"] == "b" and record.start == "b"
     assert [s["line"] for s in starts] == list(order)
     by_line = {s["line"]: s for s in starts}
     assert by_line["c"]["lap_time_s"] is None and by_line["c"]["status"] == "failed"
     assert by_line["a"]["lap_time_s"] == 40.0 and by_line["b"]["lap_time_s"] == 39.5
+    assert all(s["intervals"] == 40 for s in starts)
 
 
 def test_without_a_converged_start_the_last_is_returned_as_failed(outcomes):
     outcomes.update({"a": (FAILED, 40.0), "b": (FAILED, 39.0)})
     starts: list[dict] = []
-    _, xopt, _, record = policy._cold(_problem(("a", "b")), None, [], starts)
+    _, xopt, _, record = policy._multistart(_problem(("a", "b")), None, [], starts)
     assert xopt["line"] == "b" and record.ipopt_status == FAILED
     assert all(s["lap_time_s"] is None for s in starts)
+
+
+@pytest.fixture
+def refinement(outcomes, monkeypatch):
+    """The refinement's outcome (ipopt status) and the lines the cold solve asked for on the fine mesh."""
+    calls: dict = {"refine": [], "fine_homotopy": [], "status": SUCCESS}
+
+    def refine(problem, coarse, tr, xopt, conditions, stages, line):
+        calls["refine"].append(line)
+        return _Transcription(), {"line": line, "lap": 0.0, "mesh": "fine"}, None, \
+            SolveStage(stage="full-refine", start=line, ipopt_status=calls["status"])
+
+    homotopy = policy._homotopy
+
+    def fine_aware_homotopy(problem, conditions, stages, line):
+        if problem.mesh.intervals == 120:
+            calls["fine_homotopy"].append(line)
+        return homotopy(problem, conditions, stages, line)
+
+    monkeypatch.setattr(policy, "_refine", refine)
+    monkeypatch.setattr(policy, "_homotopy", fine_aware_homotopy)
+    return calls
+
+
+def test_a_cold_solve_runs_its_starts_on_the_coarse_mesh_and_refines_the_fastest(outcomes, refinement):
+    outcomes.update({"a": (SUCCESS, 40.0), "b": (SUCCESS, 39.5)})
+    coarse = _problem(("a", "b"), intervals=40)
+    starts: list[dict] = []
+    _, xopt, _, record = policy._cold(_problem(("a", "b"), coarse=coarse, intervals=120), None, [], starts)
+    assert refinement["refine"] == ["b"] and refinement["fine_homotopy"] == []
+    assert xopt["mesh"] == "fine" and record.stage == "full-refine"
+    assert [(s["line"], s["intervals"]) for s in starts] == [("a", 40), ("b", 40)]
+
+
+def test_a_failed_refinement_falls_back_to_the_homotopy_on_the_mesh_from_the_best_start(outcomes, refinement):
+    outcomes.update({"a": (SUCCESS, 40.0), "b": (SUCCESS, 39.5)})
+    refinement["status"] = FAILED
+    coarse = _problem(("a", "b"), intervals=40)
+    _, xopt, _, _ = policy._cold(_problem(("a", "b"), coarse=coarse, intervals=120), None, [], [])
+    assert refinement["refine"] == ["b"] and refinement["fine_homotopy"] == ["b"]
+    assert xopt["line"] == "b" and "mesh" not in xopt

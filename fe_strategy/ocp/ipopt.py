@@ -54,6 +54,15 @@ class SolverOptions:
     # optima, and which one a start lands in is the largest error of a single cold solve
     # (decisions.md, "Multi-start cold solves").
     cold_starts: tuple[str, ...] = ("racing_line", "centreline")
+    # With a divisor d > 1 a cold solve runs its starts on a mesh of 1/d the intervals (at least
+    # coarse_min_intervals) and refines the fastest; 0 (the default: measured not to pay yet, decisions.md,
+    # "Coarse-to-fine cold solves") solves every start on the mesh itself.
+    coarse_mesh_divisor: int = 0
+    coarse_min_intervals: int = 20
+    # The refinement starts at an interpolated optimum: a monotone barrier from a small value keeps it
+    # near there (decisions.md, "Coarse-to-fine cold solves").
+    refine_mu_init: float = 1e-3
+    refine_bound_push: float = 1e-4
     codegen: bool = True          # compiled NLP functions (cached on disk); False: CasADi's VM
     extra: dict = field(default_factory=dict)
 
@@ -77,7 +86,8 @@ def base_options(options: SolverOptions) -> dict:
 
 
 def start_options(options: SolverOptions, start: str) -> dict:
-    """The options of a cold (or primal) start, or of a primal-dual warm start from a solution."""
+    """The options of a cold (or primal) start, of a primal-dual warm start from a solution, or of a
+    primal start from a coarser mesh's optimum (refine)."""
     if start == "warm":
         return {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": options.warm_mu_init,
                 "ipopt.warm_start_bound_push": options.warm_bound_push,
@@ -88,7 +98,10 @@ def start_options(options: SolverOptions, start: str) -> dict:
                 "ipopt.mu_strategy": "adaptive", "ipopt.max_iter": options.warm_max_iter}
     if start == "cold":
         return {"ipopt.mu_init": options.mu_init_cold, "ipopt.mu_strategy": "adaptive"}
-    raise ValueError(f"start {start!r}; allowed: cold, warm")
+    if start == "refine":
+        return {"ipopt.mu_init": options.refine_mu_init, "ipopt.mu_strategy": "monotone",
+                "ipopt.bound_push": options.refine_bound_push, "ipopt.bound_frac": options.refine_bound_push}
+    raise ValueError(f"start {start!r}; allowed: cold, warm, refine")
 
 
 def with_start(options: SolverOptions, start: str) -> SolverOptions:

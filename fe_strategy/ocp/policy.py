@@ -18,7 +18,7 @@ from dataclasses import asdict
 import numpy as np
 
 from fe_strategy.model.powertrain import motor_wheel_speed_limit_rads
-from fe_strategy.ocp import variables
+from fe_strategy.ocp import mesh_transfer, variables
 from fe_strategy.ocp.conditions import KWH_J, LapConditions
 from fe_strategy.ocp.guess import quasi_static_guess
 from fe_strategy.ocp.ipopt import USER_STOP, converged, status_of
@@ -178,6 +178,28 @@ def _warm(problem, conditions: LapConditions, sol: LapSolution, stages: list[Sol
 
 
 def _cold(problem, conditions: LapConditions, stages: list[SolveStage], starts: list[dict]):
+    """The cold solve: every start on the coarse mesh and the fastest refined onto this one; on a mesh
+    too coarse for that (``LapProblem.coarse_problem``), every start on the mesh itself.  A refinement
+    that fails falls back to the homotopy from that start on this mesh.  ``starts`` gets each start's
+    outcome (lap times on the mesh the starts ran on, whose intervals it records)."""
+    coarse = problem.coarse_problem()
+    if coarse is None:
+        return _multistart(problem, conditions, stages, starts)
+    best = _multistart(coarse, conditions, stages, starts)
+    tr, xopt, duals, record = best
+    if record.ipopt_status == USER_STOP:
+        return _carried(problem, tr, xopt, record)
+    line = record.start
+    if tr.variant == "full" and converged(record.ipopt_status) and tr.overlap_free(xopt):
+        refined = _refine(problem, coarse, tr, xopt, conditions, stages, line)
+        if refined[3].ipopt_status == USER_STOP or (converged(refined[3].ipopt_status)
+                                                     and refined[0].overlap_free(refined[1])):
+            return refined
+    # The coarse starts or the refinement failed: the homotopy on this mesh from the best start.
+    return _homotopy(problem, conditions, stages, line or problem.options.cold_starts[0])
+
+
+def _multistart(problem, conditions: LapConditions, stages: list[SolveStage], starts: list[dict]):
     """The homotopy from each start line of ``SolverOptions.cold_starts``; the fastest converged lap
     without pedal overlap wins (else the last start's result).  ``starts`` gets each start's outcome."""
     best = last = None
@@ -193,10 +215,47 @@ def _cold(problem, conditions: LapConditions, stages: list[SolveStage], starts: 
                 last = (tr, xopt, duals, record)
             if converged(record.ipopt_status) and tr.overlap_free(xopt):
                 lap = lap_time_s(problem, tr, xopt, conditions)
-        starts.append({"line": line, "status": status_of(record.ipopt_status)[0], "lap_time_s": lap})
+        starts.append({"line": line, "status": status_of(record.ipopt_status)[0], "lap_time_s": lap,
+                       "intervals": problem.mesh.intervals})
         if lap is not None and (best is None or lap < best[0]):
             best = (lap, last)
     return best[1] if best is not None else last
+
+
+def _refine(problem, coarse, coarse_tr: Transcription, coarse_x: np.ndarray, conditions: LapConditions,
+            stages: list[SolveStage], line: str):
+    """The coarse mesh's 7-DOF lap carried onto this mesh: the quasi-static-wheel car from it (its slips
+    for the wheel speeds), then the 7-DOF car from that, as in the homotopy (decisions.md, "Coarse-to-fine
+    cold solves": the interpolated 7-DOF lap is a worse start for the fine 7-DOF NLP)."""
+    values = coarse_tr.unpack(coarse_x)
+    kappa = np.asarray(node_outputs(coarse, coarse_tr, values, conditions)["kappa"])
+    for i in range(4):
+        values[f"kappa{i + 1}"] = kappa[i]
+    qs = problem.transcription("quasi_static", "refine")
+    nf = qs.node_functions
+    s_from, s_to = coarse.s_nodes, problem.s_nodes
+    guess = {n: np.interp(s_to, s_from, values[n]) for n in (*nf.state_names, *nf.alg_names)}
+    guess.update({n: np.interp(s_to[1:], s_from[1:], values[n]) for n in variables.CONTROLS})
+    x_qs, record, duals_qs = qs.run(conditions, qs.pack(guess), Stage.REFINE_GUESS, warm=False)
+    record.start = line
+    stages.append(record)
+    if not converged(record.ipopt_status):
+        return qs, x_qs, duals_qs, record
+    full = problem.transcription("full")
+    full_guess = _full_from_quasi_static(problem, qs, qs.unpack(x_qs), conditions)
+    xopt, record, duals = full.run(conditions, full.pack(full_guess), Stage.REFINE, warm=False)
+    record.start = line
+    stages.append(record)
+    if converged(record.ipopt_status) and not full.overlap_free(xopt):
+        xopt, record, duals = _without_overlap(problem, conditions, xopt, stages, line)
+    return full, xopt, duals, record
+
+
+def _carried(problem, coarse_tr: Transcription, coarse_x: np.ndarray, record: SolveStage):
+    """An interrupted coarse stage's point on this mesh (same variant), to be reported as interrupted."""
+    tr = problem.transcription(coarse_tr.variant)
+    x = mesh_transfer.transfer_primal(coarse_tr, tr, coarse_x)
+    return tr, x, (np.zeros(tr.n_x), np.zeros(tr.n_g)), record
 
 
 def _homotopy(problem, conditions: LapConditions, stages: list[SolveStage], line: str):

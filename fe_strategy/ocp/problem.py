@@ -10,6 +10,7 @@ is ``fe_strategy.ocp.transcription``.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +58,7 @@ class LapProblem:
         self.phase_node_masks = [(mid >= ph.s_start_m) & (mid < ph.s_end_m) for ph in self.phases]
         self._transcriptions: dict[tuple[str, str], Transcription] = {}
         self.builds = 0
+        self._coarse: LapProblem | None | bool = False     # False: not made yet
 
     # ---- what the bounds depend on --------------------------------------------------------------
     def speed_cap_nodes_ms(self) -> np.ndarray:
@@ -97,9 +99,26 @@ class LapProblem:
             self.builds += 1
         return self._transcriptions[key]
 
+    def coarse_problem(self) -> LapProblem | None:
+        """The same lap on 1/``coarse_mesh_divisor`` of the intervals, where the cold solve runs its starts
+        (made once and kept); None when that would have fewer than ``coarse_min_intervals``, or when the
+        phases' boundaries do not fit it."""
+        if self._coarse is False:
+            self._coarse = None
+            divisor, floor = self.options.coarse_mesh_divisor, self.options.coarse_min_intervals
+            if divisor > 1 and self.mesh.intervals // divisor >= floor:
+                mesh = replace(self.mesh, intervals=self.mesh.intervals // divisor)
+                try:
+                    self._coarse = LapProblem(self.track, self.car, mesh, self.phases, self.options)
+                except ValueError:      # phase boundaries closer than the coarse intervals
+                    self._coarse = None
+        return self._coarse
+
     @property
     def build_s(self) -> float:
-        return sum(t.build_s for t in self._transcriptions.values())
+        """Seconds spent building this problem's NLPs (and its coarse problem's)."""
+        coarse = self._coarse.build_s if isinstance(self._coarse, LapProblem) else 0.0
+        return sum(t.build_s for t in self._transcriptions.values()) + coarse
 
     # ---- solving --------------------------------------------------------------------------------
     def solve(self, conditions: LapConditions, warm_start: LapSolution | None = None, *,

@@ -41,6 +41,8 @@ class Stage(StrEnum):
     WARM_PENALTY = "full-warm-penalty"          # the same from its own lap at the full weight
     PRIMAL = "full-primal"                      # a primal start from a solution of another mesh
     OVERLAP_PENALTY = "full-overlap-penalty"    # a converged lap that overlapped, at ten times the weight
+    REFINE_GUESS = "quasi_static-refine"        # quasi-static wheels on the mesh, from the coarse mesh's lap
+    REFINE = "full-refine"                      # the 7-DOF car on the mesh, from that
 
 
 @dataclass
