@@ -236,17 +236,9 @@ def _refine(problem, coarse, coarse_tr: Transcription, coarse_x: np.ndarray, con
     s_from, s_to = coarse.s_nodes, problem.s_nodes
     guess = {n: np.interp(s_to, s_from, values[n]) for n in (*nf.state_names, *nf.alg_names)}
     guess.update({n: np.interp(s_to[1:], s_from[1:], values[n]) for n in variables.CONTROLS})
-    x_qs, record, duals_qs = qs.run(conditions, qs.pack(guess), Stage.REFINE_GUESS, warm=False)
-    record.start = line
-    stages.append(record)
-    if not converged(record.ipopt_status):
-        return qs, x_qs, duals_qs, record
-    full = problem.transcription("full")
-    full_guess = _full_from_quasi_static(problem, qs, qs.unpack(x_qs), conditions)
-    xopt, record, duals = full.run(conditions, full.pack(full_guess), Stage.REFINE, warm=False)
-    record.start = line
-    stages.append(record)
-    if converged(record.ipopt_status) and not full.overlap_free(xopt):
+    full, xopt, duals, record = _two_stages(problem, conditions, stages, line, qs, qs.pack(guess),
+                                            (Stage.REFINE_GUESS, Stage.REFINE), go_on=converged)
+    if full.variant == "full" and converged(record.ipopt_status) and not full.overlap_free(xopt):
         xopt, record, duals = _without_overlap(problem, conditions, xopt, stages, line)
     return full, xopt, duals, record
 
@@ -263,14 +255,22 @@ def _homotopy(problem, conditions: LapConditions, stages: list[SolveStage], line
     qs = problem.transcription("quasi_static")
     guess = quasi_static_guess(problem.track, conditions.car(problem.car), problem.s_nodes,
                                conditions.power_limit_kw, line_name=line)
-    x_qs, record, duals_qs = qs.run(conditions, qs.pack(guess), Stage.QUASI_STATIC, warm=False)
+    return _two_stages(problem, conditions, stages, line, qs, qs.pack(guess), (Stage.QUASI_STATIC, Stage.FULL),
+                       go_on=lambda status: status != USER_STOP and status_of(status)[0] != "infeasible")
+
+
+def _two_stages(problem, conditions: LapConditions, stages: list[SolveStage], line: str, qs: Transcription,
+                x0: np.ndarray, names: tuple[Stage, Stage], go_on):
+    """The quasi-static-wheel NLP ``qs`` from ``x0``, then, if ``go_on(its status)``, the 7-DOF car from it
+    with wheel speeds rebuilt from its slips; each stage recorded under ``names`` and ``line``."""
+    x_qs, record, duals_qs = qs.run(conditions, x0, names[0], warm=False)
     record.start = line
     stages.append(record)
-    if record.ipopt_status == USER_STOP or status_of(record.ipopt_status)[0] == "infeasible":
+    if not go_on(record.ipopt_status):
         return qs, x_qs, duals_qs, record
     full = problem.transcription("full")
     full_guess = _full_from_quasi_static(problem, qs, qs.unpack(x_qs), conditions)
-    xopt, record, duals = full.run(conditions, full.pack(full_guess), Stage.FULL, warm=False)
+    xopt, record, duals = full.run(conditions, full.pack(full_guess), names[1], warm=False)
     record.start = line
     stages.append(record)
     return full, xopt, duals, record
