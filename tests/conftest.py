@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from fe_strategy.model import parameters as model_parameters
+from fe_strategy.ocp.conditions import CONDITION_INFO
 from fe_strategy.ocp.solution import LapSolution, SolveStats
 
 
@@ -274,9 +275,10 @@ class FakeLapProblem:
             value = getattr(base, name)
             step = 1e-4 * max(abs(value), 1.0)
             laps = []
+            high = CONDITION_INFO[name].high   # one-sided at the top of the range (an efficiency or a share of 1)
             for sign in (1.0, -1.0):
-                changed = dataclasses.replace(base, **{name: value + sign * step}) if name != "driveline_efficiency" \
-                    else dataclasses.replace(base, **{name: min(value + sign * step, 1.0)})
+                moved = value + sign * step
+                changed = dataclasses.replace(base, **{name: moved if high is None else min(moved, high)})
                 ch, w = synthetic_solution(self.track, self.car, self.mesh, changed, self.phases, power_scale)
                 laps.append((float(ch["t"][-1]), getattr(changed, name)))
             out[name] = (laps[0][0] - laps[1][0]) / (laps[0][1] - laps[1][1])

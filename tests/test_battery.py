@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from fe_strategy.data.cars import CARS_DIR, load_car
+from fe_strategy.data.cars import AS_PRINTED_SIGN, CARS_DIR, PAPER_RESULTS_SIGN, load_car
 from fe_strategy.model import battery
 from fe_strategy.model.loads import loads_for_forces
 from fe_strategy.model.vehicle import OUTPUT_NAMES, VehicleModel, default_params
@@ -97,6 +97,8 @@ def test_heat_terms_match_hand_values(model, soc, t_motor):
 
 
 def test_reversible_heat_sign_follows_eq_46(model):
+    """The shipped cars keep eq. 46 as printed (battery.reversible_heat_sign = -1: Q_rev = -I T dU/dT)."""
+    assert model.car.battery.reversible_heat_sign == AS_PRINTED_SIGN
     t_batt = 308.15
     # dU/dT > 0 at 50 % SOC (entropic curve built to the paper's pattern), < 0 at 10 % and 100 %
     assert _pack_by_hand(0.5)[2] > 0 and _pack_by_hand(0.1)[2] < 0 and _pack_by_hand(1.0)[2] < 0
@@ -109,6 +111,123 @@ def test_reversible_heat_sign_follows_eq_46(model):
     # the irreversible heat is positive either way
     assert _outputs(model, 0.5, t_batt, regen)["q_irr"] > 0
     assert _outputs(model, 0.5, t_batt, drive)["q_irr"] > 0
+
+
+def _with_sign(car, sign):
+    return car.with_overrides({"reversible_heat_sign": sign}, source="test")
+
+
+def test_reversible_heat_closed_form_for_both_signs(gen2):
+    """Q_rev = s I T_b dU/dT (eq. 46, ERRATA row 46).  At SOC 50 % dU/dT > 0: propelling (I > 0) the sign of the
+    paper's results adds heat, the printed sign removes it; regenerating (I < 0) the other way round."""
+    t_batt = 317.15
+    u, r, dudt = _pack_by_hand(0.5)
+    assert dudt > 0
+    paper, printed = _with_sign(gen2, PAPER_RESULTS_SIGN), _with_sign(gen2, AS_PRINTED_SIGN)
+    for p_kw in (200.0, -150.0):
+        i = _current_by_hand(p_kw * 1e3, u, r)
+        q_paper = float(battery.reversible_heat_w(paper, i, t_batt, dudt))
+        q_printed = float(battery.reversible_heat_w(printed, i, t_batt, dudt))
+        assert q_paper == pytest.approx(i * t_batt * dudt, rel=1e-15)
+        assert q_printed == pytest.approx(-i * t_batt * dudt, rel=1e-15)
+        if p_kw > 0:
+            assert q_paper > 0 > q_printed      # propelling at SOC 50 %: adds heat / removes it
+        else:
+            assert q_printed > 0 > q_paper
+    # Through the vehicle model (what the OCP integrates): the sign reaches q_rev and only q_rev.
+    o_paper = _outputs(VehicleModel(paper), 0.5, t_batt, 600.0)
+    o_printed = _outputs(VehicleModel(printed), 0.5, t_batt, 600.0)
+    assert o_paper["q_rev"] == pytest.approx(-o_printed["q_rev"], rel=1e-12) and o_paper["q_rev"] > 0
+    assert o_paper["q_irr"] == o_printed["q_irr"] and o_paper["current"] == o_printed["current"]
+
+
+# Table 6 (SOC 50 %): peak propulsion heat for R(SOC), R + 20 % and R - 50 %, kW; the paper's ratios to case 1.
+TABLE6_PEAK_HEAT_KW = (16.97, 19.99, 9.46)
+TABLE6_RATIOS = (19.99 / 16.97, 9.46 / 16.97)          # 1.178, 0.557
+TABLE6_SCALES = (1.0, 1.2, 0.5)
+# How close the paper's sign comes to Table 6's ratios with our curves (measured: 0.020 and 0.005).
+TABLE6_RATIO_TOL = 0.025
+
+
+def _table6_peak_heats_kw(car, resistance_scale=1.0):
+    """Q_irr + Q_rev at 200 kW (the race power the peak is reached at), SOC 50 %, 44 C, for the three R cases."""
+    u, t_batt = float(battery.open_circuit_voltage(car, 0.5)), 44.0 + 273.15
+    dudt = float(battery.entropic_coefficient(car, 0.5))
+    out = []
+    for scale in TABLE6_SCALES:
+        r = float(battery.resistance(car, 0.5, scale * resistance_scale))
+        i = float(battery.current_a(200e3, u, r))
+        out.append((battery.irreversible_heat_w(i, r) + float(battery.reversible_heat_w(car, i, t_batt, dudt))) / 1e3)
+    return np.array(out)
+
+
+def test_table6_peak_heats_need_the_sign_of_the_papers_results(gen2):
+    """The evidence of ERRATA row 46 (docs/decisions.md, "Reversible heat sign"): with our curves only
+    Q_rev = +I T dU/dT gives Table 6's ratios; the printed sign gives far less than half the heat at half R."""
+    paper = _table6_peak_heats_kw(_with_sign(gen2, PAPER_RESULTS_SIGN))
+    printed = _table6_peak_heats_kw(_with_sign(gen2, AS_PRINTED_SIGN))
+    assert paper == pytest.approx([16.18, 19.38, 8.93], abs=0.01)        # issue 22's numbers
+    assert printed == pytest.approx([10.66, 13.78, 3.60], abs=0.01)
+    paper_ratios, printed_ratios = paper[1:] / paper[0], printed[1:] / printed[0]
+    assert paper_ratios == pytest.approx([1.198, 0.552], abs=0.01)
+    assert printed_ratios == pytest.approx([1.293, 0.338], abs=0.01)
+    for ours, table in zip(paper_ratios, TABLE6_RATIOS, strict=True):
+        assert abs(ours - table) <= TABLE6_RATIO_TOL                   # the paper's sign: Table 6's ratios
+    assert printed_ratios[1] < 0.5                                     # printed: less than half at half R
+    assert abs(printed_ratios[0] - TABLE6_RATIOS[0]) > 4 * TABLE6_RATIO_TOL
+
+
+def test_table6_peak_heats_fit_with_the_papers_sign_only(gen2):
+    """An R level and an entropic scale fitted to Table 6's three heats: with the paper's sign R x 1.008 and
+    dU/dT x 1.19 leave residuals under 0.14 kW; with the printed sign no values come within 1 kW of all three."""
+    from scipy.optimize import least_squares
+
+    def residuals(sign, x):
+        car = gen2.with_overrides({"reversible_heat_sign": sign, "entropic_scale": x[1]}, source="test")
+        return _table6_peak_heats_kw(car, x[0]) - np.array(TABLE6_PEAK_HEAT_KW)
+
+    bounds = ([0.2, 0.0], [5.0, 3.0])   # the entropic scale's range as a condition
+    paper = least_squares(lambda x: residuals(PAPER_RESULTS_SIGN, x), [1.0, 1.0], bounds=bounds)
+    printed = least_squares(lambda x: residuals(AS_PRINTED_SIGN, x), [1.0, 1.0], bounds=bounds)
+    assert paper.x == pytest.approx([1.008, 1.19], abs=0.01)
+    assert np.max(np.abs(paper.fun)) < 0.14
+    assert np.max(np.abs(printed.fun)) > 1.0
+
+
+def test_low_soc_weight_is_a_smooth_step_from_10_to_50_percent():
+    soc = np.array([0.0, 0.05, 0.1, 0.3, 0.5, 0.7, 1.0])
+    assert np.array_equal(battery.low_soc_weight(soc), [1.0, 1.0, 1.0, 0.5, 0.0, 0.0, 0.0])
+    grid = np.linspace(0.0, 1.0, 2001)
+    w = battery.low_soc_weight(grid)
+    assert np.all(np.diff(w) <= 0)                                        # monotone
+    # C2 at both ends of the step: the one-sided cubic makes the difference quotients O(h) and O(h^2) there,
+    # against a slope of 4.7 /SOC and a curvature of 36 /SOC^2 inside.
+    h = 1e-4
+    for end in (battery.LOW_SOC_FULL, battery.LOW_SOC_END):
+        left, mid, right = (battery.low_soc_weight(np.array([end + d]))[0] for d in (-h, 0.0, h))
+        assert abs(right - left) / (2 * h) < 1e-5
+        assert abs(right - 2 * mid + left) / h**2 < 0.05
+    assert float(battery.low_soc_weight(0.3)) == 0.5                     # the CasADi path (the OCP's)
+
+
+def test_low_soc_factor_scales_r_below_mid_soc_only(gen2):
+    twice = gen2.with_overrides({"low_soc_resistance_factor": 2.0}, source="test")
+    soc = np.array([0.02, 0.1, 0.3, 0.5, 0.8])
+    ratio = battery.resistance(twice, soc, 0.9) / battery.resistance(gen2, soc, 0.9)
+    assert ratio == pytest.approx([2.0, 2.0, 1.5, 1.0, 1.0], rel=1e-12)  # 1 + (f - 1) w(SOC)
+    assert float(battery.resistance(twice, 0.3)) == pytest.approx(1.5 * float(battery.resistance(gen2, 0.3)),
+                                                                  rel=1e-12)
+    # At factor 1 (the shipped cars) the curve is exactly the table's, on both paths.
+    assert np.array_equal(battery.resistance(gen2, soc), gen2.battery.resistance_scale * np.interp(
+        soc, *battery.curve_samples(gen2, "r_ohm")))
+
+
+def test_entropic_scale_multiplies_du_dt(gen2):
+    half = gen2.with_overrides({"entropic_scale": 0.5}, source="test")
+    soc = np.array([0.1, 0.5, 1.0])
+    assert battery.entropic_coefficient(half, soc) == pytest.approx(0.5 * battery.entropic_coefficient(gen2, soc),
+                                                                    rel=1e-15)
+    assert float(battery.entropic_coefficient(half, 0.5)) == pytest.approx(0.5 * _pack_by_hand(0.5)[2], rel=1e-9)
 
 
 @pytest.mark.parametrize("name", ["gen2", "gen3-paper"])

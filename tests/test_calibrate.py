@@ -26,7 +26,8 @@ from fe_strategy.study.calibration.fit import CalibrationReporter
 # Exact synthetic data are fitted to this relative accuracy (the fit's own tolerance is far tighter).
 RECOVERY_REL = 1e-5
 SENSITIVITY_NAMES = ("mass_kg", "mu_scale", "lift_area_m2", "drag_area_m2", "width_offset_m", "rolling_resistance",
-                     "driveline_efficiency", "resistance_scale", "cooling_scale")
+                     "driveline_efficiency", "resistance_scale", "cooling_scale", "regen_share", "brake_bias_front",
+                     "entropic_scale", "low_soc_resistance_factor")
 
 
 def analytic_figures(c: LapConditions) -> tuple[float, float, float]:
@@ -43,13 +44,29 @@ def analytic_figures(c: LapConditions) -> tuple[float, float, float]:
     return lap_s, energy_kwh, delta_t_k
 
 
+def analytic_flows(c: LapConditions) -> tuple[float, float]:
+    """(RESS energy propelling, regenerated), kWh, of resolved conditions: the net energy of ``analytic_figures``
+    plus a regeneration that grows with the regen share, with the rear brake share the more the higher the power
+    (so laps at two power limits tell the two shares apart), and falls with drag."""
+    energy_kwh = analytic_figures(c)[1]
+    power = c.power_limit_kw / 200.0
+    regen_kwh = 0.5 * c.regen_share * (1.0 + 0.8 * (0.6 - c.brake_bias_front) * power**2) * (c.mass_kg / 900.0) / (
+        1.0 + 0.5 * (c.drag_area_m2 - 0.9))
+    return energy_kwh + regen_kwh, regen_kwh
+
+
 def synthetic_solution(track, c: LapConditions, status: str = "optimal") -> LapSolution:
-    """A LapSolution of ``analytic_figures`` (resolved conditions): t(s), energy and temperature channels."""
+    """A LapSolution of ``analytic_figures`` and ``analytic_flows`` (resolved conditions): t(s), energy,
+    temperature, and constant propelling and regenerating RESS powers (their lap integrals are the flows)."""
     lap_s, energy_kwh, delta_t_k = analytic_figures(c)
+    propel_kwh, regen_kwh = analytic_flows(c)
     s = np.linspace(0.0, float(track.length_m), 41)
     frac = s / s[-1]
+    ones = np.ones_like(s)
     channels = {"s": s, "t": lap_s * (frac + 0.02 * np.sin(2 * np.pi * frac)), "energy_j": energy_kwh * 3.6e6 * frac,
-                "t_batt_c": c.t_batt0_c + delta_t_k * frac}
+                "t_batt_c": c.t_batt0_c + delta_t_k * frac, "sf": ones * lap_s / s[-1],
+                "power_drive_ress": ones * propel_kwh * 3.6e6 / lap_s,
+                "power_regen_ress": ones * regen_kwh * 3.6e6 / lap_s}
     stats = SolveStats(status=status, ipopt_status="Solve_Succeeded" if status == "optimal" else "Failed",
                        message="synthetic", iterations=1, solve_time_s=0.0, time_in_functions_s=0.0,
                        time_in_solver_s=0.0, n_variables=1, n_constraints=1)
@@ -287,6 +304,35 @@ def test_cli_writes_record_report_car_and_track(fake, cli, write_cal, tmp_path):
     assert np.allclose(track.w_right(s) - base.w_right(s), -0.5, atol=1e-4)
 
 
+def test_energy_flows_are_fitted_by_finite_differences(fake, write_cal, tmp_path):
+    """RESS propelling and regenerated energy per lap (Table 7's quantities) as observations: the new free
+    parameters regen_share and brake_bias_front are recovered from them through finite-difference columns."""
+    truth = {"regen_share": 0.8, "brake_bias_front": 0.55, "drag_area_m2": 1.0}
+    low, high = {"power_limit_kw": LOW_KW}, {"power_limit_kw": HIGH_KW}
+    body = (free_table("regen_share", 0.0, 1.0, start=1.0) + free_table("brake_bias_front", 0.3, 1.0)
+            + free_table("drag_area_m2", 0.6, 1.4)
+            + observation("lap_low", "lap_time_s", observed("lap_time_s", **low, **truth), 0.01, **low)
+            + observation("lap_high", "lap_time_s", observed("lap_time_s", **high, **truth), 0.01, **high)
+            + observation("propel_low", "propel_kwh", observed("propel_kwh", **low, **truth), 0.001, **low)
+            + observation("regen_low", "regen_kwh", observed("regen_kwh", **low, **truth), 0.001, **low)
+            + observation("propel_high", "propel_kwh", observed("propel_kwh", **high, **truth), 0.001, **high)
+            + observation("regen_high", "regen_kwh", observed("regen_kwh", **high, **truth), 0.001, **high))
+    result = run_calibration(write_cal(body), tmp_path / "cal.h5")
+    for name, value in truth.items():
+        p = result.parameter(name)
+        assert p.value == pytest.approx(value, rel=RECOVERY_REL), (name, p.value)
+        assert p.identifiable, (name, p.verdict)
+    units = {r.id: r.unit for r in result.fitted}
+    assert units["propel_low"] == units["regen_low"] == "kWh"
+    record = read_record(tmp_path / "cal.h5")
+    assert {"fd:regen_share", "fd:brake_bias_front", "fd:drag_area_m2"} <= set(record["kind"])
+    assert "propel_kwh" in record and "regen_kwh" in record            # each lap's flows, every evaluation
+    at_fit = synthetic(**low, **result.values)
+    assert at_fit.propel_kwh == pytest.approx(observed("propel_kwh", **low, **truth), rel=1e-6)
+    assert at_fit.regen_kwh == pytest.approx(observed("regen_kwh", **low, **truth), rel=1e-6)
+    assert at_fit.propel_kwh - at_fit.regen_kwh == pytest.approx(at_fit.energy_kwh, rel=1e-12)
+
+
 def test_workers_give_the_same_fit(fake, write_cal, tmp_path):
     serial = run_calibration(write_cal(recovery_body(), "s"), tmp_path / "s.h5")
     parallel = run_calibration(write_cal(recovery_body(), "p"), tmp_path / "p.h5", workers=2)
@@ -343,6 +389,18 @@ BAD_INPUT = {
     "unknown quantity": (free_table("mass_kg", 850.0, 1050.0)
                          + observation("race", "top_speed_kmh", 250.0, 1.0, power_mode="race"),
                          "observations[0] (id 'race'): quantity"),
+    "unknown quantity lists the energy flows": (
+        free_table("mass_kg", 850.0, 1050.0) + observation("race", "regen_kj", 250.0, 1.0, power_mode="race"),
+        "heat_regen_kj, propel_kwh, regen_kwh"),
+    "regen share above one": (free_table("regen_share", 0.5, 1.2) + GOOD_OBS,
+                              "free[0] (name 'regen_share'): high = 1.2: outside what regen_share allows; allowed: "
+                              "a number in [0, 1]"),
+    "brake bias at zero": (free_table("brake_bias_front", 0.0, 0.8) + GOOD_OBS,
+                           "free[0] (name 'brake_bias_front'): low = 0"),
+    "entropic scale above three": (free_table("entropic_scale", 0.0, 4.0) + GOOD_OBS,
+                                   "free[0] (name 'entropic_scale'): high = 4"),
+    "low-SOC factor below half": (free_table("low_soc_resistance_factor", 0.2, 2.0) + GOOD_OBS,
+                                  "free[0] (name 'low_soc_resistance_factor'): low = 0.2"),
     "start outside bounds": (free_table("mass_kg", 850.0, 1050.0, start=1100.0) + GOOD_OBS,
                              "free[0] (name 'mass_kg'): start = 1100"),
     "prior outside bounds": (free_table("mass_kg", 850.0, 1050.0, prior=800.0, prior_sd=10.0) + GOOD_OBS,

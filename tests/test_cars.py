@@ -12,7 +12,15 @@ import pytest
 
 import fe_strategy.cli.car  # noqa: F401  (registers `car` on the app until the lead's _register does)
 from fe_strategy.cli import main
-from fe_strategy.data.cars import CARS_DIR, Car, load_car, shipped_cars
+from fe_strategy.data.cars import (
+    AS_PRINTED_SIGN,
+    CARS_DIR,
+    DEFAULT_SOURCE,
+    PAPER_RESULTS_SIGN,
+    Car,
+    load_car,
+    shipped_cars,
+)
 from fe_strategy.errors import UserError
 
 GEN2_TOML = (CARS_DIR / "gen2.toml").read_text()
@@ -82,6 +90,28 @@ def test_gen3_paper_differs_from_gen2_only_where_sec_4_4_says():
     assert gen3p["power.race_kw"]["value"] == 300.0 and gen3p["driveline.regen_share"]["value"] == 0.65
 
 
+@pytest.mark.parametrize("name", ["gen2", "gen2-fit", "gen3-paper", "gen3"])
+def test_shipped_cars_keep_the_printed_reversible_heat_sign(name):
+    """Fitted with eq. 46 as printed; the refit with the paper's sign is pending (issue 22), so they say so."""
+    car = load_car(name)
+    assert car.battery.reversible_heat_sign == AS_PRINTED_SIGN == -1.0
+    source = car.battery.sources["reversible_heat_sign"]
+    assert "as printed" in source and "fitted with the printed sign" in source and "issue 22" in source
+    assert car.battery.entropic_scale == 1.0 and car.battery.low_soc_resistance_factor == 1.0
+
+
+def test_a_car_file_without_the_sign_gets_the_papers_results_sign(tmp_path):
+    lines = [line for line in GEN2_TOML.splitlines() if not line.startswith("reversible_heat_sign")]
+    path = tmp_path / "unsigned.toml"
+    path.write_text("\n".join(lines) + "\n")
+    car = load_car(path)
+    assert car.battery.reversible_heat_sign == PAPER_RESULTS_SIGN == 1.0
+    assert car.parameters()["battery.reversible_heat_sign"]["source"] == DEFAULT_SOURCE
+    assert car.with_overrides({"reversible_heat_sign": -1.0}).battery.reversible_heat_sign == -1.0
+    with pytest.raises(UserError, match="reversible_heat_sign.*allowed: \\+1"):
+        car.with_overrides({"reversible_heat_sign": 0.0})
+
+
 def test_overrides():
     car = load_car("gen2")
     heavy = car.with_overrides({"mass_kg": 950.0, "aero.drag_coefficient": 0.8}, source="sweep")
@@ -120,6 +150,14 @@ BAD_FILES = {
     "equal_reference_loads": (_edit('fz_ref2_n = { value = 6000.0,', 'fz_ref2_n = { value = 2000.0,'),
                               "fz_ref2_n"),
     "missing_table": (GEN2_TOML.replace("[load_transfer]", "[load_transfer_x]"), "load_transfer"),
+    "reversible_heat_sign_not_a_sign": (_edit("reversible_heat_sign = { value = -1.0,",
+                                              "reversible_heat_sign = { value = 0.5,"),
+                                        "battery.reversible_heat_sign: Value error, 0.5 is not allowed; allowed: +1"),
+    "entropic_scale_above_3": (_edit("entropic_scale = { value = 1.0,", "entropic_scale = { value = 3.5,"),
+                               "battery.entropic_scale"),
+    "low_soc_factor_below_half": (_edit("low_soc_resistance_factor = { value = 1.0,",
+                                        "low_soc_resistance_factor = { value = 0.2,"),
+                                  "battery.low_soc_resistance_factor"),
 }
 
 

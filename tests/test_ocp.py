@@ -20,6 +20,7 @@ from fe_strategy.ocp.conditions import LapConditions, Phase
 from fe_strategy.ocp.ipopt import SolverOptions
 from fe_strategy.ocp.mesh import Mesh
 from fe_strategy.ocp.problem import LapProblem
+from fe_strategy.ocp.solution import Stage
 from fe_strategy.ocp.transcription import OVERLAP_PENALTY
 from fe_strategy.ocp.verify import integrate_intervals
 
@@ -75,10 +76,15 @@ def test_cold_start_converges_and_reports_statistics(problem, laps):
     st = free.stats
     assert st.iterations > 0 and st.n_variables > 1000 and st.n_constraints > 1000
     # Every cold start runs the homotopy, quasi-static wheels then the full car (decisions.md, "Multi-start
-    # cold solves").
+    # cold solves"); a full stage that converged with the pedals overlapping is re-solved from itself at ten
+    # times the weight (decisions.md, "Pedal overlap"), which a floating-point path may or may not need.
     starts = problem.options.cold_starts
-    assert [s.stage for s in st.stages] == ["quasi_static", "full"] * len(starts)
-    assert [s.start for s in st.stages] == [line for line in starts for _ in ("quasi_static", "full")]
+    homotopy = [s for s in st.stages if s.stage != Stage.OVERLAP_PENALTY]
+    assert [s.stage for s in homotopy] == ["quasi_static", "full"] * len(starts)
+    assert [s.start for s in homotopy] == [line for line in starts for _ in ("quasi_static", "full")]
+    for before, stage in zip(st.stages, st.stages[1:], strict=False):
+        if stage.stage == Stage.OVERLAP_PENALTY:
+            assert before.stage == Stage.FULL and stage.start == before.start
     assert st.time_in_functions_s > 0 and st.time_in_solver_s > 0
     # A 1.47 km circuit with 200 kW: a lap of tens of seconds at a sensible mean speed.
     mean_speed = free["s"][-1] / free.lap_time_s
@@ -131,12 +137,13 @@ def chemical_energy_j(car, channels):
 
 
 def reversible_heat_j(car, channels):
-    """The integral of Q_2 = -I T dU_oc/dT over the lap, as Q times the integral of T dU_oc/dT(SOC) dSOC
-    along the SOC path (I dt = -Q dSOC), node to node: no time quadrature."""
+    """The integral of Q_2 = s I T dU_oc/dT over the lap (s the car's reversible_heat_sign, eq. 46), as -s Q times
+    the integral of T dU_oc/dT(SOC) dSOC along the SOC path (I dt = -Q dSOC), node to node: no time quadrature."""
     soc, f = _antiderivative(car, battery.entropic_coefficient)
     t_k = channels["t_batt_c"] + 273.15
     rise = np.diff(np.interp(channels["soc"], soc, f))
-    return 3600.0 * battery.pack_capacity_ah(car) * float(np.sum(0.5 * (t_k[1:] + t_k[:-1]) * rise))
+    sign = -car.battery.reversible_heat_sign
+    return sign * 3600.0 * battery.pack_capacity_ah(car) * float(np.sum(0.5 * (t_k[1:] + t_k[:-1]) * rise))
 
 
 @pytest.mark.parametrize("name", ["free", "cap90", "cap80", "soc50", "power250", "dtcap", "dtcap_soc30"])

@@ -8,7 +8,7 @@ import pytest
 
 from fe_strategy.errors import UserError
 from fe_strategy.model.parameters import base_values
-from fe_strategy.ocp.conditions import LapConditions, Phase
+from fe_strategy.ocp.conditions import PARAMETERS, LapConditions, Phase
 from fe_strategy.ocp.mesh import Mesh
 from fe_strategy.study.spec import expand_cases, grid_case_id, load_study, parse_study, resolve_study
 
@@ -35,6 +35,11 @@ BAD_SPECS = [
     ("battery_too_cold", "[[cases]]\nid = \"a\"\nt_batt0_c = -40\n", ["t_batt0_c", "-40", "[-20, 80]"]),
     ("resistance_zero", "[[cases]]\nid = \"a\"\nresistance_scale = 0\n", ["resistance_scale", "(0, 5]"]),
     ("resistance_huge", "[[cases]]\nid = \"a\"\nresistance_scale = 6\n", ["resistance_scale", "(0, 5]"]),
+    ("regen_share_above_one", "[[cases]]\nid = \"a\"\nregen_share = 1.2\n", ["regen_share", "[0, 1]"]),
+    ("brake_bias_zero", "[[cases]]\nid = \"a\"\nbrake_bias_front = 0\n", ["brake_bias_front", "(0, 1]"]),
+    ("entropic_scale_huge", "[[cases]]\nid = \"a\"\nentropic_scale = 3.5\n", ["entropic_scale", "[0, 3]"]),
+    ("low_soc_factor_small", "[[cases]]\nid = \"a\"\nlow_soc_resistance_factor = 0.4\n",
+     ["low_soc_resistance_factor", "[0.5, 3]"]),
     ("energy_cap_negative", "[[cases]]\nid = \"a\"\nenergy_cap_kwh = -1.0\n", ["energy_cap_kwh", "-1.0"]),
     ("delta_t_cap_zero", "[[cases]]\nid = \"a\"\ndelta_t_cap_k = 0\n", ["delta_t_cap_k", "greater than 0"]),
     ("bad_power_mode", "[[cases]]\nid = \"a\"\npower_mode = \"turbo\"\n", ["power_mode", "turbo", "race"]),
@@ -152,6 +157,32 @@ def test_resolution_to_lap_conditions():
     assert study.mesh == Mesh(intervals=Mesh().intervals, degree=Mesh().degree)  # the OCP's default mesh
     assert a.phases == (Phase(100.0, 300.0, power_limit_kw=car.power_limit_kw("attack"), name="attack zone"),
                         Phase(500.0, 600.0, speed_cap_kmh=80.0, name="phase2"))
+
+
+def test_regeneration_and_battery_shape_are_case_fields_and_nlp_parameters():
+    """regen_share, brake_bias_front, entropic_scale and low_soc_resistance_factor: the car's values unless set,
+    set per case (or per grid value), and NLP parameters: they reach the parameter vector, in PARAMETERS order."""
+    spec = parse_study({
+        "name": "k", "track": "test_circuit", "car": "gen3-paper",
+        "cases": [{"id": "car"}, {"id": "set", "regen_share": 0.4, "brake_bias_front": 0.7, "entropic_scale": 1.5,
+                                  "low_soc_resistance_factor": 2.0}],
+        "grid": {"regen_share": [0.5, "none"]},
+    })
+    study = resolve_study(spec)
+    by_id = {c.case_id: c for c in study.cases}
+    assert set(by_id) == {"car", "set", "kr0.5", "krnone"}
+    car = by_id["car"].car
+    own = by_id["car"].conditions
+    assert (own.regen_share, own.brake_bias_front, own.entropic_scale, own.low_soc_resistance_factor) == \
+        (car.driveline.regen_share, car.driveline.brake_bias_front, 1.0, 1.0) == (0.65, 0.6, 1.0, 1.0)
+    assert by_id["krnone"].conditions.regen_share == 0.65 and by_id["kr0.5"].conditions.regen_share == 0.5
+    params = dict(zip(PARAMETERS, by_id["set"].conditions.params(car), strict=True))
+    assert (params["regen_share"], params["brake_bias_front"], params["entropic_scale"],
+            params["low_soc_resistance_factor"]) == (0.4, 0.7, 1.5, 2.0)
+    # What the NLP's parameters make of the car, for guesses and checks outside the NLP.
+    moved = by_id["set"].conditions.car(car)
+    assert (moved.driveline.regen_share, moved.driveline.brake_bias_front, moved.battery.entropic_scale,
+            moved.battery.low_soc_resistance_factor) == (0.4, 0.7, 1.5, 2.0)
 
 
 def test_mesh_override_and_car_overrides():

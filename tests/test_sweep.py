@@ -207,6 +207,24 @@ def test_sweep_param_case_field_and_default_output(cli, fake_problem, write_stud
     assert s["r1.5"].lap_time_s == pytest.approx(s["r0.5"].lap_time_s)
 
 
+@pytest.mark.parametrize("field, values, ids", [
+    ("regen_share", "0.6,0.9", ["kr0.6", "kr0.9"]),
+    ("brake_bias_front", "0.55,0.65", ["kb0.55", "kb0.65"]),
+    ("entropic_scale", "0.5,1.5", ["dudt0.5", "dudt1.5"]),
+    ("low_soc_resistance_factor", "1,2", ["rlow1", "rlow2"]),
+])
+def test_sweep_param_the_new_case_fields(cli, fake_problem, write_study, tmp_path, field, values, ids):
+    """The regeneration and battery-shape parameters are case fields: one problem, re-solved per value."""
+    out = tmp_path / f"{field}.h5"
+    code, _, err = cli("sweep", "param", field, write_study(BASE, name=field), "--values", values, "--out", out)
+    assert code == 0, err
+    s = {x.case_id: x for x in results.read_summaries(out)}
+    assert list(s) == ids
+    assert [s[i].spec[field] for i in ids] == [float(v) for v in values.split(",")]
+    assert fake_problem.builds == 1
+    assert {getattr(c, field) for c, _ in fake_problem.calls} == {float(v) for v in values.split(",")}
+
+
 def test_thermal_sweep_caps_the_temperature_rise(cli, fake_problem, write_study, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     code, _, err = cli("sweep", "thermal", write_study(BASE, name="th"), "--caps", "0.2,0.25,none")
@@ -245,11 +263,19 @@ TWO_CASES = BASE + '[[cases]]\nid = "a"\n[[cases]]\nid = "b"\nsoc0 = 0.5\n'
     (["sweep", "param", "car.mass_kg", "{study}", "--values", "heavy"], "not a number"),
     (["sweep", "param", "car.mass_kg", "{study}", "--values", "-5"], "mass_kg = -5"),
     (["sweep", "param", "soc0", "{study}", "--values", "0.5,1.5"], "soc0[1] = 1.5"),
+    (["sweep", "param", "regen_share", "{study}", "--values", "0.5,1.1"], "regen_share[1] = 1.1"),
+    (["sweep", "param", "brake_bias_front", "{study}", "--values", "0"], "brake_bias_front[0] = 0"),
+    (["sweep", "param", "car.regen_share", "{kr}", "--values", "0.5"],
+     "the study sets the case field regen_share = 0.7, which replaces the car's"),
+    (["sweep", "param", "car.cooling_scale", "{cool}", "--values", "2"],
+     "the study sets the case field cooling_scale = 1.5, which replaces the car's"),
     (["fit", "{dir}/none.h5"], "none.h5: no such file"),
     (["fit", "{study}", "--degree", "0"], "--degree: '0' is not allowed"),
 ])
 def test_bad_input_is_one_line_and_exit_2(cli, fake_problem, write_study, tmp_path, argv, match):
-    paths = {"study": write_study(BASE, name="bad"), "two": write_study(TWO_CASES, name="two"), "dir": tmp_path}
+    paths = {"study": write_study(BASE, name="bad"), "two": write_study(TWO_CASES, name="two"), "dir": tmp_path,
+             "kr": write_study(BASE + "regen_share = 0.7\n", name="kr"),
+             "cool": write_study(BASE + "cooling_scale = 1.5\n", name="cool")}
     code, _, err = cli(*(a.format(**paths) for a in argv))
     assert code == 2, err
     assert len(err.strip().splitlines()) == 1 and err.startswith("error: ") and match in err, err

@@ -1,9 +1,11 @@
 """Battery electro-thermal model (sec. 2.3, eq. 43-50, Table A1).
 
 Lumped battery + coolant thermal mass; heat = irreversible I^2 R(SOC) plus reversible (entropic)
--I T_b dU_oc/dT(SOC) (eq. 46 as printed: I > 0 discharging, T_b in kelvin); cooling by a
+s I T_b dU_oc/dT(SOC) (eq. 46: I > 0 discharging, T_b in kelvin; s = +1 as the paper's results were
+computed, -1 as eq. 46 is printed, a car-file choice: ERRATA.md row 46); cooling by a
 speed-dependent combined coefficient h_comb(V) A_b (eq. 50).  Curves against SOC are cubic
-B-spline interpolants of ``cars/battery_curves.csv`` (C2: no kinks for the optimiser).
+B-spline interpolants of ``cars/battery_curves.csv`` (C2: no kinks for the optimiser), with the
+car's calibration factors: the resistance scale, a low-SOC resistance factor and a factor on dU/dT.
 
 Every function takes CasADi symbols (the optimal control problem) or numbers.  On numpy arrays or
 numpy scalars the functions take a numpy path (the lap surrogate integrates this same model along
@@ -86,14 +88,48 @@ def open_circuit_voltage(car: Car, soc):
     return _curve_at(car, "ocv_v", soc)
 
 
+#: The low-SOC resistance weight w(SOC) is 1 up to this SOC ...
+LOW_SOC_FULL = 0.10
+#: ... and 0 from this one (mid SOC) up; a C2 quintic step in between (``low_soc_weight``).
+LOW_SOC_END = 0.50
+
+
+def _clip01(x):
+    if _on_numpy(x):
+        return np.clip(x, 0.0, 1.0)
+    return ca.fmin(ca.fmax(x, 0.0), 1.0)
+
+
+def low_soc_weight(soc):
+    """w(SOC): 1 for SOC <= LOW_SOC_FULL (10 %), 0 for SOC >= LOW_SOC_END (50 %), and in between
+    1 - (10 t^3 - 15 t^4 + 6 t^5) with t = (SOC - 0.1) / 0.4: twice continuously differentiable
+    (first and second derivatives zero at both ends), monotone.  Where the low-SOC resistance factor acts: not
+    the paper's (eq. 45-46 take R(SOC) as given), a calibration freedom for the shape of fig. A4 below mid SOC
+    (issue 22; docs/correlation.md)."""
+    t = _clip01((soc - LOW_SOC_FULL) / (LOW_SOC_END - LOW_SOC_FULL))
+    return 1.0 - t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
+
+
+def low_soc_resistance_shape(soc, factor):
+    """1 + (f - 1) w(SOC): the low-SOC factor f on R(SOC) (eq. 45-46, fig. A4 reshaped below mid SOC):
+    f at SOC <= 10 %, 1 at SOC >= 50 %, blended by ``low_soc_weight`` in between; exactly 1 for f = 1."""
+    return 1.0 + (factor - 1.0) * low_soc_weight(soc)
+
+
 def resistance(car: Car, soc, resistance_scale=1.0):
-    """R(SOC), ohmic + polarisation, pack, ohm (eq. 45-46, fig. A4), times a scale (sec. 4.3.3)."""
-    return resistance_scale * _curve_at(car, "r_ohm", soc)
+    """R(SOC), ohmic + polarisation, pack, ohm (eq. 45-46, fig. A4), times a scale (sec. 4.3.3) and the car's
+    low-SOC shape: R = s R_curve(SOC) (1 + (f - 1) w(SOC)), f = ``battery.low_soc_resistance_factor``
+    (``low_soc_resistance_shape``; f = 1: the curve as given)."""
+    r_ohm = resistance_scale * _curve_at(car, "r_ohm", soc)
+    factor = car.battery.low_soc_resistance_factor
+    if isinstance(factor, int | float) and factor == 1.0:   # a number: the curve as given, exactly
+        return r_ohm
+    return r_ohm * low_soc_resistance_shape(soc, factor)
 
 
 def entropic_coefficient(car: Car, soc):
-    """dU_oc/dT(SOC), pack, V/K (eq. 46, fig. A2)."""
-    return _curve_at(car, "dudt_v_per_k", soc)
+    """dU_oc/dT(SOC), pack, V/K (eq. 46, fig. A2), times the car's ``battery.entropic_scale``."""
+    return car.battery.entropic_scale * _curve_at(car, "dudt_v_per_k", soc)
 
 
 def max_power_w(u_oc, r_ohm):
@@ -118,9 +154,13 @@ def irreversible_heat_w(current, r_ohm):
     return current * current * r_ohm
 
 
-def reversible_heat_w(current, t_batt_k, dudt):
-    """Q_2 = -I T_b dU_oc/dT (eq. 46 as printed; I > 0 discharging, T_b in K)."""
-    return -current * t_batt_k * dudt
+def reversible_heat_w(car: Car, current, t_batt_k, dudt):
+    """Q_2 = s I T_b dU_oc/dT (eq. 46; I > 0 discharging, T_b in K), s = ``battery.reversible_heat_sign``.
+
+    s = -1 is eq. 46 as printed (Q_2 = -I T_b dU/dT); s = +1 is the sign the paper's results were computed
+    with (ERRATA.md row 46): Table 6's peak propulsion heats at SOC 50 %, where dU/dT > 0, need a
+    reversible part that adds heat while propelling (docs/decisions.md, "Reversible heat sign")."""
+    return car.battery.reversible_heat_sign * current * t_batt_k * dudt
 
 
 def cooling_coefficient_wk(car: Car, speed_ms, cooling_scale=None):

@@ -1,10 +1,11 @@
 """The car's correlation parameters: values a solve may change without rebuilding the model.
 
 Each is a number the model's expressions read from the car (mass, friction level, downforce, drag,
-rolling resistance, driveline efficiency, battery resistance and cooling scales).  ``apply`` writes
-values into a copy of the car, numbers or CasADi symbols alike, so the same physics functions build
-the NLP with these values as parameters; ``fitted_car`` writes fitted numbers into a car file's own
-fields with their source.
+rolling resistance, driveline efficiency, regen share, brake bias, the entropic scale and the low-SOC
+resistance factor; and the battery's resistance and cooling scales, which the model takes as
+arguments).  ``apply`` writes values into a copy of the car, numbers or CasADi symbols alike, so the
+same physics functions build the NLP with these values as parameters; ``fitted_car`` writes fitted
+numbers into a car file's own fields with their source.
 """
 
 from __future__ import annotations
@@ -55,6 +56,17 @@ MODEL_PARAMETERS: tuple[ModelParameter, ...] = (
     ModelParameter("driveline_efficiency", "-", "motor shaft power / RESS power when driving",
                    lambda car: car.driveline.powertrain_efficiency,
                    lambda car, v: {"driveline.powertrain_efficiency": v}),
+    ModelParameter("regen_share", "-", "k_r: regenerative share of the brake-pedal torque on a motor axle "
+                   "(eq. 34-36)", lambda car: car.driveline.regen_share,
+                   lambda car, v: {"driveline.regen_share": v}),
+    ModelParameter("brake_bias_front", "-", "k_b: share of the brake-pedal torque on the front wheels (eq. 28-31)",
+                   lambda car: car.driveline.brake_bias_front, lambda car, v: {"driveline.brake_bias_front": v}),
+    ModelParameter("entropic_scale", "-", "factor on the entropic coefficient dU/dT(SOC) (eq. 46, fig. A2)",
+                   lambda car: car.battery.entropic_scale, lambda car, v: {"battery.entropic_scale": v}),
+    ModelParameter("low_soc_resistance_factor", "-", "f in R(SOC) (1 + (f - 1) w(SOC)): the resistance below mid "
+                   "SOC (eq. 45-46, fig. A4; model.battery.low_soc_resistance_shape)",
+                   lambda car: car.battery.low_soc_resistance_factor,
+                   lambda car, v: {"battery.low_soc_resistance_factor": v}),
 )
 BY_NAME: dict[str, ModelParameter] = {p.name: p for p in MODEL_PARAMETERS}
 NAMES: tuple[str, ...] = tuple(BY_NAME)
@@ -67,6 +79,13 @@ def base_values(car: Car) -> dict[str, float]:
     """The car's value of every correlation parameter (and of the two battery scales)."""
     out = {p.name: float(p.base(car)) for p in MODEL_PARAMETERS}
     return {**out, **{name: car.value(field) for name, field in BATTERY_SCALE_FIELDS.items()}}
+
+
+def car_fields(car: Car, name: str) -> tuple[str, ...]:
+    """The car fields ("section.field") that parameter ``name`` (a model parameter or a battery scale) writes."""
+    if name in BATTERY_SCALE_FIELDS:
+        return (BATTERY_SCALE_FIELDS[name],)
+    return tuple(BY_NAME[name].fields(car, 1.0))
 
 
 def _field_updates(car: Car, values: dict) -> dict[str, object]:

@@ -55,7 +55,7 @@ def regen_capacity_nm(power_limit_w: float, torque_limit_nm: float, omega_sum, u
     return smooth_max(cap, 0.0, TORQUE_EPS_NM)
 
 
-def blended_regen_nm(regen_share: float, pedal_torque_nm, capacity_nm):
+def blended_regen_nm(regen_share, pedal_torque_nm, capacity_nm):
     """Regenerative part (<= 0) of an axle's pedal torque (<= 0): -min(k_r |T|, capacity) (eq. 34-36)."""
     return -smooth_min(-regen_share * pedal_torque_nm, capacity_nm, TORQUE_EPS_NM)
 
@@ -69,7 +69,7 @@ def wheel_torques(car: Car, torque_motor, torque_brake, omega):
     ``diff_rear``/``diff_front`` (eq. 27).
     """
     dl = car.driveline
-    kb, kr = dl.brake_bias_front, dl.regen_share
+    kb, kr = dl.brake_bias_front, dl.regen_share     # numbers, or symbols (NLP parameters)
     pedal_front = kb * torque_brake
     pedal_rear = (1.0 - kb) * torque_brake
     omega_rear = omega[2] + omega[3]
@@ -77,7 +77,9 @@ def wheel_torques(car: Car, torque_motor, torque_brake, omega):
     # With no pedal overlap the paddle is the only other use of the motor while braking: -T_m.
     paddle_used = smooth_pos(-torque_motor, TORQUE_EPS_NM)
     cap_rear = regen_capacity_nm(dl.regen_rear_max_kw * 1e3, t_max_rear, omega_rear, paddle_used)
-    regen_rear = blended_regen_nm(kr, pedal_rear, cap_rear) if kr > 0 else 0.0 * torque_brake
+    # A number k_r = 0 has no regenerative pedal torque at all; a symbol (an NLP parameter) takes the general form.
+    no_regen = isinstance(kr, int | float) and kr <= 0
+    regen_rear = 0.0 * torque_brake if no_regen else blended_regen_nm(kr, pedal_rear, cap_rear)
     if car.has_front_motor:
         t_max_front = motor_wheel_torque_limit_nm(dl.gear_ratio_front, dl.motor_front_max_torque_nm)
         cap_front = regen_capacity_nm(dl.regen_front_max_kw * 1e3, t_max_front, omega[0] + omega[1], 0.0)

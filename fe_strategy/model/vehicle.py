@@ -91,7 +91,7 @@ def evaluate(car: Car, x, inp, fz, p) -> dict:
     dudt = battery.entropic_coefficient(car, soc)
     current = battery.current_a(p_ress, ocv, res)
     q_irr = battery.irreversible_heat_w(current, res)
-    q_rev = battery.reversible_heat_w(current, t_batt, dudt)
+    q_rev = battery.reversible_heat_w(car, current, t_batt, dudt)
     speed = ca.sqrt(u * u + v * v)
     q_cool = battery.cooling_heat_w(car, speed, t_batt, t_amb, cool_scale)
     dt_batt = battery.temperature_rate(car, q_irr, q_rev, q_cool)

@@ -125,6 +125,22 @@ class LapConditions:
         None, unit="-", doc="motor shaft power / RESS power when driving (default: the car's)",
         allowed="a number in (0, 1] or \"none\" (the car's)", low=0.0, low_open=True, high=1.0, none_word=True,
         distance_scale=0.05, grid_prefix="eta", model_parameter=True)
+    regen_share: float | None = _condition(
+        None, unit="-", doc="k_r: regenerative share of the brake-pedal torque on a motor axle, up to the motor's "
+        "regen limits (eq. 34-36; default: the car's)", allowed="a number in [0, 1] or \"none\" (the car's)",
+        low=0.0, high=1.0, none_word=True, distance_scale=0.2, grid_prefix="kr", model_parameter=True)
+    brake_bias_front: float | None = _condition(
+        None, unit="-", doc="k_b: share of the brake-pedal torque on the front wheels (eq. 28-31; default: the car's)",
+        allowed="a number in (0, 1] or \"none\" (the car's)", low=0.0, low_open=True, high=1.0, none_word=True,
+        distance_scale=0.1, grid_prefix="kb", model_parameter=True)
+    entropic_scale: float | None = _condition(
+        None, unit="-", doc="factor on the entropic coefficient dU/dT(SOC) of the reversible heat (eq. 46; default: "
+        "the car's)", allowed="a number in [0, 3] or \"none\" (the car's)", low=0.0, high=3.0, none_word=True,
+        distance_scale=0.5, grid_prefix="dudt", model_parameter=True)
+    low_soc_resistance_factor: float | None = _condition(
+        None, unit="-", doc="f: R(SOC) times 1 + (f - 1) w(SOC), w 1 up to SOC 10 % and 0 from SOC 50 % (eq. 45-46; "
+        "default: the car's)", allowed="a number in [0.5, 3] or \"none\" (the car's)", low=0.5, high=3.0,
+        none_word=True, distance_scale=0.5, grid_prefix="rlow", model_parameter=True)
     lap_time_max_s: float | None = _condition(
         None, unit="s", doc="lap time the solution must not exceed, s", allowed="a number in (0, 3600] s or "
         "\"none\"", low=0.0, low_open=True, high=3600.0, none_word=True, distance_scale=5.0, grid_prefix="tmax",

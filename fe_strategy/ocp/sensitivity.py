@@ -47,6 +47,10 @@ SENSITIVITIES: tuple[Sensitivity, ...] = (
     Sensitivity("delta_t_cap_k", "K", 0.1, "0.1 K"),
     Sensitivity("resistance_scale", "-", 0.1, "10 % of R"),
     Sensitivity("cooling_scale", "-", 0.1, "0.1 of the cooling scale"),
+    Sensitivity("regen_share", "-", 0.1, "0.1 of the regen share k_r"),
+    Sensitivity("brake_bias_front", "-", 0.02, "2 % of front brake bias"),
+    Sensitivity("entropic_scale", "-", 0.1, "10 % of dU/dT"),
+    Sensitivity("low_soc_resistance_factor", "-", 0.1, "10 % of R at low SOC"),
 )
 BY_NAME: dict[str, Sensitivity] = {s.name: s for s in SENSITIVITIES}
 SENSITIVITY_UNITS: dict[str, str] = {s.name: s.sensitivity_unit for s in SENSITIVITIES}

@@ -13,9 +13,6 @@ from fe_strategy.model import battery as model
 
 __all__ = ["BatteryIntegrator"]
 
-#: Curves of the car's battery table, by the names the surrogate stores them under.
-CURVE_KEYS = {"ocv_v": "ocv_v", "r_ohm": "r_ohm", "dudt_vk": "dudt_v_per_k"}
-
 
 class BatteryIntegrator:
     """Temperature rise and SOC drop of one car's pack over power and speed traces at one ambient."""
@@ -28,13 +25,13 @@ class BatteryIntegrator:
         self.capacity_ah = float(model.pack_capacity_ah(car))
 
     def curve_samples(self) -> dict[str, np.ndarray]:
-        """The pack curves as the numpy path evaluates them: ``soc`` and U_oc (V), R (ohm, scaled), dU/dT (V/K)."""
+        """The pack curves as the numpy path evaluates them: ``soc`` and U_oc (V), R (ohm, with the resistance
+        scale and the car's low-SOC factor), dU/dT (V/K, with the car's entropic scale): the model's functions at
+        the sampled SOCs, where they return the samples (times the factors) exactly."""
         soc, _ = model.curve_samples(self.car, "ocv_v")
-        out = {"soc": soc}
-        for name, key in CURVE_KEYS.items():
-            out[name] = model.curve_samples(self.car, key)[1]
-        out["r_ohm"] = out["r_ohm"] * self.resistance_scale
-        return out
+        return {"soc": soc, "ocv_v": model.open_circuit_voltage(self.car, soc),
+                "r_ohm": model.resistance(self.car, soc, self.resistance_scale),
+                "dudt_vk": model.entropic_coefficient(self.car, soc)}
 
     def open_circuit_energy_kwh(self, soc_low: float, soc_high: float) -> float:
         """Q times the integral of U_oc dSOC over the sampled SOCs in [soc_low, soc_high]: the energy the pack holds
@@ -56,7 +53,7 @@ class BatteryIntegrator:
         dudt = model.entropic_coefficient(car, soc)
         current = model.current_a(power_w, u_oc, r_ohm)
         q_irr = model.irreversible_heat_w(current, r_ohm)
-        q_rev = model.reversible_heat_w(current, t_batt_k, dudt)
+        q_rev = model.reversible_heat_w(car, current, t_batt_k, dudt)
         q_cool = model.cooling_heat_from_coefficient_w(cooling_wk, t_batt_k, self.t_ambient_k)
         return model.soc_rate(car, current), model.temperature_rate(car, q_irr, q_rev, q_cool)
 

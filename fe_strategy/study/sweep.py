@@ -28,7 +28,8 @@ from typing import Any
 from pydantic import ValidationError
 
 from fe_strategy.errors import OptionError, UserError
-from fe_strategy.ocp.conditions import CONDITION_INFO, LIMITS
+from fe_strategy.model.parameters import car_fields
+from fe_strategy.ocp.conditions import CONDITION_INFO, LIMITS, MODEL_CONDITIONS, LapConditions
 from fe_strategy.study.parallel import DaskBackend
 from fe_strategy.study.reading import merge_case_fields, validation_error
 from fe_strategy.study.runner import StudyRun, run_study
@@ -301,10 +302,12 @@ def _car_sweep(spec, path, parameter, numbers, base_id, base, mesh_intervals, op
         problem = exc.args[0] if exc.args and exc.args[0] != name else "unknown car parameter"
         raise UserError(f"sweep param {parameter}: {problem}; allowed: car.<name> with a name of `fe-strategy car "
                         "info` (e.g. car.mass_kg, car.cooling_scale, car.tyre_rear.mu_x_max1)") from None
-    if (section, field_) == ("cooling", "cooling_scale") and base.get("cooling_scale") is not None:
-        raise UserError(f"sweep param {parameter}: the study sets the case field cooling_scale = "
-                        f"{base['cooling_scale']:g}, which replaces the car's; sweep cooling_scale instead, or drop "
-                        "it from the study")
+    for condition in MODEL_CONDITIONS:   # a case field that replaces this car value would hide the sweep
+        replaces = getattr(LapConditions(), condition) is None   # mu_scale multiplies the car's values instead
+        if replaces and base.get(condition) is not None and f"{section}.{field_}" in car_fields(car, condition):
+            raise UserError(f"sweep param {parameter}: the study sets the case field {condition} = "
+                            f"{base[condition]:g}, which replaces the car's; sweep {condition} instead, or drop "
+                            "it from the study")
     cases = []
     for index, pos in enumerate(_solve_order(parameter, numbers)):
         overrides = {**spec.car_overrides, name: numbers[pos]}

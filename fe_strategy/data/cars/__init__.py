@@ -25,13 +25,21 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from fe_strategy.errors import UserError
 
 CARS_DIR = Path(__file__).resolve().parent
 # The source of a value the car file leaves to the schema's default.
 DEFAULT_SOURCE = "default of the car schema (not in the car file)"
+
+
+#: The reversible heat's sign (``Battery.reversible_heat_sign``): Q_2 = +I T_b dU/dT as the paper's results
+#: were computed (Table 6, sec. 4.3.1), or -I T_b dU/dT as eq. 46 is printed (ERRATA.md row 46).
+PAPER_RESULTS_SIGN = 1.0
+AS_PRINTED_SIGN = -1.0
+REVERSIBLE_HEAT_SIGNS = ("+1 (Q_2 = +I T_b dU/dT, the sign of the paper's results) or -1 (Q_2 = -I T_b dU/dT, "
+                         "eq. 46 as printed)")
 
 
 def _p(unit: str, doc: str, **kw) -> Any:
@@ -139,7 +147,7 @@ class Wheels(_Section):
 
 class Driveline(_Section):
     brake_bias_front: float = _p("-", "k_b: share of the brake-pedal torque on each front wheel (eq. 28-31)",
-                                 ge=0, le=1)
+                                 gt=0, le=1)
     regen_share: float = _p("-", "k_r: regenerative share of the pedal brake torque on a motor axle "
                             "(eq. 34-36), up to the regen power limit; the rest is friction", ge=0, le=1)
     diff_damping_rear_nms: float = _p("N m s/rad", "k_d of the rear limited-slip differential (eq. 27)",
@@ -179,6 +187,22 @@ class Battery(_Section):
                                  "(sec. 4.3.3)", gt=0, default=1.0)
     entropic_curve: float = _p("-", "which dU/dT column: 0 = cell_dUdT_V_per_K (paper sign pattern), "
                                "1 = cell_dUdT_LGM50_ORegan2022_V_per_K (measured LG M50)", ge=0, le=1)
+    entropic_scale: float = _p("-", "factor on the dU/dT(SOC) curve of the reversible heat (eq. 46, fig. A2); 1: "
+                               "the curve as given", ge=0, le=3, default=1.0)
+    low_soc_resistance_factor: float = _p(
+        "-", "f: R(SOC) times 1 + (f - 1) w(SOC), w 1 up to SOC 10 % and 0 from SOC 50 % (eq. 45-46, "
+        "fig. A4; model.battery.low_soc_weight); 1: the curve as given", ge=0.5, le=3, default=1.0)
+    reversible_heat_sign: float = _p(
+        "-", f"s in the reversible heat Q_2 = s I T_b dU/dT (eq. 46, I > 0 discharging): {REVERSIBLE_HEAT_SIGNS}. "
+        "The paper's results (Table 6, sec. 4.3.1) use +1 (ERRATA.md row 46)",
+        default=PAPER_RESULTS_SIGN)
+
+    @field_validator("reversible_heat_sign")
+    @classmethod
+    def _one_of_two_signs(cls, value: float) -> float:
+        if value not in (PAPER_RESULTS_SIGN, AS_PRINTED_SIGN):
+            raise ValueError(f"{value:g} is not allowed; allowed: {REVERSIBLE_HEAT_SIGNS}")
+        return value
 
 
 class Cooling(_Section):

@@ -66,6 +66,8 @@ class SolveOutcome:
     peak_heat_kw: float = float("nan")
     heat_propel_kj: float = float("nan")
     heat_regen_kj: float = float("nan")
+    propel_kwh: float = float("nan")
+    regen_kwh: float = float("nan")
     sector_times_s: tuple[float, ...] = ()
     sensitivity: dict[str, float] = field(default_factory=dict)
     warm: bool = False                # started from a solution

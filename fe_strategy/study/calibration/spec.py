@@ -53,14 +53,15 @@ __all__ = [
 
 #: The parameters a calibration may fit (each a case condition of ``LapConditions``).
 FREE_PARAMETERS = ("mass_kg", "mu_scale", "lift_area_m2", "drag_area_m2", "width_offset_m", "rolling_resistance",
-                   "driveline_efficiency", "resistance_scale", "cooling_scale")
+                   "driveline_efficiency", "resistance_scale", "cooling_scale", "regen_share", "brake_bias_front",
+                   "entropic_scale", "low_soc_resistance_factor")
 #: A property of the track: it applies to every observation, whatever its car.  The others describe the
 #: calibration's car and apply to the observations of that car only (another car keeps its own values).
 TRACK_PARAMETERS = ("width_offset_m",)
 #: What an observation may measure, and its unit: the lap's figures (``LapSolution`` properties of the same
 #: name) and the time between two distances.
 LAP_QUANTITY_UNITS = {"lap_time_s": "s", "energy_kwh": "kWh", "delta_t_k": "K", "peak_heat_kw": "kW",
-                      "heat_propel_kj": "kJ", "heat_regen_kj": "kJ"}
+                      "heat_propel_kj": "kJ", "heat_regen_kj": "kJ", "propel_kwh": "kWh", "regen_kwh": "kWh"}
 QUANTITY_UNITS = {**LAP_QUANTITY_UNITS, "sector_time_s": "s"}
 QUANTITIES = tuple(QUANTITY_UNITS)
 DEFAULT_MAX_EVALUATIONS = 60
