@@ -55,8 +55,8 @@ class SolverOptions:
     # (decisions.md, "Multi-start cold solves").
     cold_starts: tuple[str, ...] = ("racing_line", "centreline")
     # With a divisor d > 1 a cold solve runs its starts on a mesh of 1/d the intervals (at least
-    # coarse_min_intervals) and refines the fastest; 0 (the default: measured not to pay yet, decisions.md,
-    # "Coarse-to-fine cold solves") solves every start on the mesh itself.
+    # coarse_min_intervals) and refines the fastest; 0, the default, solves every start on the mesh itself
+    # (off because it does not pay yet: decisions.md, "Coarse-to-fine cold solves").
     coarse_mesh_divisor: int = 0
     coarse_min_intervals: int = 20
     # The refinement starts at an interpolated optimum: a monotone barrier from a small value keeps it
