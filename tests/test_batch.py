@@ -106,7 +106,9 @@ def test_the_committed_studies_resolve_in_section_order():
     assert all(gen3.case(c).car.name == "gen3-paper" for c in energy_grid_ids(gen3))
     assert gen3.case("table7_gen3").conditions.power_limit_kw == 300.0
     tab6 = loaded["sec4.3.3_resistance"]
-    assert sorted(c.conditions.resistance_scale for c in tab6.cases) == [0.5, 1.0, 1.2]
+    # R(SOC), + 20 %, - 50 %: factors on the fitted car's own resistance, not absolute scales.
+    assert sorted(c.conditions.resistance_factor for c in tab6.cases) == [0.5, 1.0, 1.2]
+    assert {c.conditions.resistance_scale for c in tab6.cases} == {tab6.cases[0].car.battery.resistance_scale}
     # Where the paper gives no condition, the study says it assumed one.
     for name in ("sec4.3.3_resistance", "sec4.4_gen2_gen3"):
         assert "assumed" in loaded[name].spec.description
@@ -173,8 +175,8 @@ def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_p
     more = (g3.regen_kwh / g2.regen_kwh - 1) * 100
     ours, verdict = _finding(report, "fig. 22", "regen ")
     assert f"{more:+.0f} %" in ours
-    assert verdict == ("yes" if more >= 25 and g3.front_regen_kwh > 0.1 * g3.regen_kwh
-                       and g2.front_regen_kwh < 1e-3 else "no")
+    assert verdict == ("yes" if more >= 25 and g3.regen_front_kwh > 0.1 * g3.regen_kwh
+                       and g2.regen_front_kwh < 1e-3 else "no")
     ours, verdict = _finding(report, "fig. 23")
     assert f"delta-T {g2.delta_t_k:.3f} -> {g3.delta_t_k:.3f} K" in ours
     hotter_from_propelling = g3.delta_t_k > g2.delta_t_k and \
@@ -193,7 +195,7 @@ def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_p
 
 def test_a_failed_case_is_flagged_in_the_report_and_exits_1(paper_copy, tmp_path, scaled, cli):
     scaled.fail_when = staticmethod(lambda c: ("infeasible", "synthetic: the limits cannot all be met",
-                                               "Infeasible_Problem_Detected") if c.resistance_scale == 1.2 else None)
+                                               "Infeasible_Problem_Detected") if c.resistance_factor == 1.2 else None)
     out = tmp_path / "out"
     code, stdout, err = cli("batch", paper_copy, "--out-dir", out, "--mesh-intervals", K, "--no-figures")
     assert code == 1, err
@@ -308,4 +310,13 @@ def test_real_solver_one_case_per_section(paper_copy, tmp_path):
     report = batch.report_path.read_text()
     for key in SECTIONS:
         assert re.search(rf"^## {re.escape(key)} ", report, re.M), key
-    print(f"real batch, one case per section: {elapsed:.1f} s")
+    # Gen3 regenerates through both MGUs: the two shares add up to the lap's regen (parts of the same power,
+    # to rounding), the front's a real part of it; the stored figures are the lap's own.
+    gens = tmp_path / "out" / "sec4.4_gen2_gen3_k40.h5"
+    g3, stored = results.load_solution(gens, "table7_gen3"), results.read_summary(gens, "table7_gen3")
+    assert g3.regen_front_kwh + g3.regen_rear_kwh == pytest.approx(g3.regen_kwh, rel=1e-12)
+    assert 0.1 * g3.regen_kwh < g3.regen_front_kwh < g3.regen_kwh and g3.friction_brake_kwh > 0.0
+    for key in ("regen_front_kwh", "regen_rear_kwh", "friction_brake_kwh"):
+        assert getattr(stored, key) == pytest.approx(getattr(g3, key), rel=1e-12), key
+    print(f"real batch, one case per section: {elapsed:.1f} s; table7_gen3 regen front {g3.regen_front_kwh:.3f}, "
+          f"rear {g3.regen_rear_kwh:.3f}, friction brakes {g3.friction_brake_kwh:.3f} kWh")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -20,8 +21,10 @@ from fe_strategy.data.cars import load_car
 from fe_strategy.data.track import load_track
 from fe_strategy.ocp.conditions import LapConditions
 from fe_strategy.ocp.solution import LapSolution, SolveStats
-from fe_strategy.study.calibration import evaluate, read_record, run_calibration
+from fe_strategy.study import store
+from fe_strategy.study.calibration import evaluate, load_calibration, read_record, resolve_calibration, run_calibration
 from fe_strategy.study.calibration.fit import CalibrationReporter
+from fe_strategy.study.calibration.held_out import held_out_path
 
 # Exact synthetic data are fitted to this relative accuracy (the fit's own tolerance is far tighter).
 RECOVERY_REL = 1e-5
@@ -36,11 +39,15 @@ def analytic_figures(c: LapConditions) -> tuple[float, float, float]:
     mass = c.mass_kg / 900.0
     grip = c.mu_scale * (1.0 + 0.04 * (c.lift_area_m2 + c.width_offset_m))   # the pair only through its sum
     # Mass and drag act differently at each power limit, so laps at two limits can tell them apart.
+    # The NLP takes the product of the resistance scale and factor (LapConditions.params); a little of the
+    # pack's resistance reaches the lap (a thermally capped lap slows with it).
+    resistance = c.resistance_scale * getattr(c, "resistance_factor", 1.0)
     lap_s = (60.0 * mass ** (0.2 + 0.2 * power) * grip**-0.5 * power**-0.25
-             * (1.0 + 0.08 * (c.drag_area_m2 - 0.9) * power) + 200.0 * (c.rolling_resistance - 0.01))
+             * (1.0 + 0.08 * (c.drag_area_m2 - 0.9) * power) + 200.0 * (c.rolling_resistance - 0.01)
+             + 0.3 * (resistance - 1.0))
     energy_kwh = (1.4 * mass**0.7 * power**0.6 * (1.0 + 0.3 * (c.drag_area_m2 - 0.9) * power**2)
                   / c.driveline_efficiency)
-    delta_t_k = 1.5 * c.resistance_scale * energy_kwh**2 / math.sqrt(c.cooling_scale)
+    delta_t_k = 1.5 * resistance * energy_kwh**2 / math.sqrt(c.cooling_scale)
     return lap_s, energy_kwh, delta_t_k
 
 
@@ -94,6 +101,9 @@ class AnalyticLap:
             return synthetic_solution(self.track, c, "failed")
         sol = synthetic_solution(self.track, c)
         sol.sensitivity = {name: self._slope(c, name) for name in SENSITIVITY_NAMES}
+        # The real NLP's parameter is the product of the resistance scale and factor: its sensitivity is per
+        # unit of that product.
+        sol.sensitivity["resistance_scale"] /= c.resistance_factor
         return sol
 
     @staticmethod
@@ -270,6 +280,54 @@ def test_held_out_observations_are_reported_and_never_fitted(fake, write_cal, tm
     assert ids["lap_attack"].model == pytest.approx(model.lap_time_s, rel=1e-12)
     assert ids["lap_attack"].residual_sd == pytest.approx((model.lap_time_s - 70.0) / 0.01)
     assert ids["heat_high"].case_id == "lap_high"   # shares a fitted lap: no extra solve
+
+
+def test_a_resistance_factor_scales_the_fitted_resistance(fake, write_cal, tmp_path):
+    """An observation at R + 20 % (resistance_factor 1.2) is a lap at 1.2 times the fitted scale: the fit
+    recovers the scale from laps and rises at factors 1 and 1.2, its lap-time Jacobian through the factor."""
+    truth = 1.1
+    body = free_table("resistance_scale", 0.5, 2.0, start=0.8)
+    for factor in (1.0, 1.2):
+        fields = {"power_mode": "race", "resistance_factor": factor}
+        body += observation(f"lap_f{factor}", "lap_time_s", observed("lap_time_s", **fields,
+                            resistance_scale=truth), 0.01, **fields)
+        hot = {**fields, "t_ambient_c": 30.0}   # a lap of its own: the lap-time cases use the sensitivity
+        body += observation(f"dt_f{factor}", "delta_t_k", observed("delta_t_k", **hot, resistance_scale=truth),
+                            0.01, **hot)
+    result = run_calibration(write_cal(body), tmp_path / "cal.h5")
+    assert result.parameter("resistance_scale").value == pytest.approx(truth, rel=RECOVERY_REL)
+    # Its standard error is that of the Jacobian with every row through the factor: the lap-time rows (from
+    # the sensitivity, per unit of the NLP's product) and the rises (finite differences) alike.
+    rows = []
+    for factor in (1.0, 1.2):
+        c = LapConditions(power_mode="race", resistance_factor=factor, resistance_scale=truth,
+                          t_ambient_c=30.0).resolve(load_car("gen2"))
+        rise = [analytic_figures(dataclasses.replace(c, resistance_scale=truth + d))[2] for d in (1e-6, -1e-6)]
+        rows += [0.3 * factor / 0.01, (rise[0] - rise[1]) / 2e-6 / 0.01]
+    expected_se = 1.0 / math.sqrt(sum(r * r for r in rows))
+    assert result.parameter("resistance_scale").se == pytest.approx(expected_se, rel=1e-3)
+
+
+def test_held_out_cases_are_solved_as_a_study_chained_among_themselves(fake, write_cal, tmp_path):
+    """The held-out laps go through the study runner: stored in their own results file, warm-started along a
+    chain of held-out neighbours (never one warm step from a fitted lap), at the fitted values."""
+    held = "".join(observation(f"race_e{cap}", "lap_time_s", 70.0, 0.01, table="held_out", power_mode="race",
+                               energy_cap_kwh=cap, soc0=0.6) for cap in (1.5, 1.4, 1.3))
+    result = run_calibration(write_cal(recovery_body(held)), tmp_path / "cal.h5")
+    path = held_out_path(tmp_path / "cal.h5")
+    stored = {s.case_id: s for s in store.read_summaries(path)}
+    assert set(stored) == {"race_e1.5", "race_e1.4", "race_e1.3"} and all(s.ok for s in stored.values())
+    # One cold start, then each held-out case warm from another held-out case.
+    starts = sorted(s.warm_start_from for s in stored.values())
+    assert starts[0] == "" and set(starts[1:]) <= set(stored)
+    fitted_limits = {LOW_KW, HIGH_KW}
+    for conditions, start in fake.solves:
+        if conditions.soc0 == 0.6 and start is not None:
+            assert start["power_limit_kw"] not in fitted_limits and start["soc0"] == 0.6
+    for r in result.held_out:     # the model values are the stored laps', at the fitted values
+        assert r.model == pytest.approx(stored[r.case_id].lap_time_s, rel=1e-12)
+        sol = synthetic(power_mode="race", energy_cap_kwh=float(r.case_id.split("_e")[1]), soc0=0.6, **result.values)
+        assert r.model == pytest.approx(sol.lap_time_s, rel=1e-9)
 
 
 def test_cli_writes_record_report_car_and_track(fake, cli, write_cal, tmp_path):
@@ -557,3 +615,14 @@ def test_recovers_mass_and_width_with_the_shared_fake_problem(fake_problem, writ
         assert abs(p.value - value) <= max(p.se, 1e-9), (name, p.value, p.se)
         assert p.se < 0.1 * abs(p.start - value)   # the observations, not the start, set it
     assert result.solves == len(fake_problem.calls)
+
+
+SHIPPED = sorted((Path(__file__).resolve().parents[1] / "studies" / "calibration").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.stem for p in SHIPPED])
+def test_shipped_calibration_files_resolve(path):
+    """Every shipped calibration file is valid against today's cars and circuits, and holds laps out."""
+    cal = resolve_calibration(load_calibration(path), path)
+    assert cal.observations and cal.held_out
+    assert {o.id for o in cal.observations}.isdisjoint(o.id for o in cal.held_out)

@@ -75,29 +75,40 @@ def test_gen2_holds_the_paper_values():
     assert not car.has_front_motor and car.driveline.diff_damping_front_nms == 0.0
 
 
-def test_gen3_paper_differs_from_gen2_only_where_sec_4_4_says():
+def test_gen3_paper_differs_from_gen2_fit_only_where_sec_4_4_says():
     """'the vehicle specs of Gen 3 remain the same as Gen 2 except a front differential and 300 kW race
-    power'; k_r = 0.65; the front MGU regenerates (sec. 1); 51 kWh (Table 1)."""
-    gen2, gen3p = load_car("gen2").parameters(), load_car("gen3-paper").parameters()
+    power'; k_r = 0.65 (fitted by paper_gen3.toml); the front MGU regenerates (sec. 1); 51 kWh (Table 1).
+    Its grip and aero are its own fit (paper_gen3.toml); the rest is the fitted Gen2's, battery included."""
+    gen2, gen3p = load_car("gen2-fit").parameters(), load_car("gen3-paper").parameters()
     differ = {k for k in gen2 if gen2[k]["value"] != gen3p[k]["value"]}
-    allowed = {"driveline.regen_share", "driveline.diff_damping_front_nms", "driveline.front_motor",
-               "driveline.motor_front_max_torque_nm", "driveline.regen_front_max_kw",
-               "driveline.regen_rear_max_kw", "power.race_kw", "power.attack_kw", "power.qualifying_kw",
-               "battery.usable_energy_kwh"}
-    assert differ <= allowed
-    assert {"driveline.diff_damping_front_nms", "driveline.front_motor", "power.race_kw",
-            "driveline.regen_share"} <= differ
-    assert gen3p["power.race_kw"]["value"] == 300.0 and gen3p["driveline.regen_share"]["value"] == 0.65
+    sec_4_4 = {"driveline.regen_share", "driveline.diff_damping_front_nms", "driveline.front_motor",
+               "driveline.motor_front_max_torque_nm", "driveline.regen_front_max_kw", "power.race_kw",
+               "power.attack_kw", "power.qualifying_kw", "battery.usable_energy_kwh"}
+    own_fit = {k for k in differ - sec_4_4 if "fitted by paper_gen3.toml" in gen3p[k]["source"]}
+    assert own_fit <= {"aero.drag_coefficient", "aero.lift_coefficient",
+                       *(f"{t}.{m}" for t in ("tyre_front", "tyre_rear")
+                         for m in ("mu_x_max1", "mu_x_max2", "mu_y_max1", "mu_y_max2"))}
+    assert differ <= sec_4_4 | own_fit
+    assert {"driveline.diff_damping_front_nms", "driveline.front_motor", "power.race_kw"} <= differ
+    assert gen3p["power.race_kw"]["value"] == 300.0
+    assert gen3p["driveline.regen_rear_max_kw"]["value"] == gen2["driveline.regen_rear_max_kw"]["value"] == 250.0
 
 
-@pytest.mark.parametrize("name", ["gen2", "gen2-fit", "gen3-paper", "gen3"])
-def test_shipped_cars_keep_the_printed_reversible_heat_sign(name):
-    """Fitted with eq. 46 as printed; the refit with the paper's sign is pending (issue 22), so they say so."""
+@pytest.mark.parametrize("name, sign, fitted_by", [("gen2", -1.0, None), ("gen3", -1.0, None),
+                                                   ("gen2-fit", 1.0, "paper_energy_heat.toml"),
+                                                   ("gen3-paper", 1.0, "paper_energy_heat.toml")])
+def test_reversible_heat_sign_of_each_shipped_car(name, sign, fitted_by):
+    """The fitted cars use the sign of the paper's results (+1) and say which fit set their battery with it;
+    gen2 and gen3 keep eq. 46 as printed, the sign their hand-set cooling was chosen with."""
     car = load_car(name)
-    assert car.battery.reversible_heat_sign == AS_PRINTED_SIGN == -1.0
+    assert car.battery.reversible_heat_sign == sign
     source = car.battery.sources["reversible_heat_sign"]
-    assert "as printed" in source and "fitted with the printed sign" in source and "issue 22" in source
-    assert car.battery.entropic_scale == 1.0 and car.battery.low_soc_resistance_factor == 1.0
+    if fitted_by is None:
+        assert sign == AS_PRINTED_SIGN and "as printed" in source
+    else:
+        assert "paper's results" in source and fitted_by in source
+        assert fitted_by in car.battery.sources["resistance_scale"]
+        assert fitted_by in car.cooling.sources["cooling_scale"]
 
 
 def test_a_car_file_without_the_sign_gets_the_papers_results_sign(tmp_path):

@@ -16,6 +16,7 @@ from fe_strategy.data.track import load_track
 from fe_strategy.model import battery
 from fe_strategy.model.battery import thermal_mass_jk
 from fe_strategy.model.powertrain import motor_wheel_torque_limit_nm
+from fe_strategy.model.vehicle import VehicleModel, default_params
 from fe_strategy.ocp.conditions import LapConditions, Phase
 from fe_strategy.ocp.ipopt import SolverOptions
 from fe_strategy.ocp.mesh import Mesh
@@ -196,6 +197,53 @@ def test_constraints_hold(problem, laps, name):
     # Flying lap: vehicle states periodic.
     for ch in ("u", "v", "yaw_rate", "n", "xi", "steer"):
         assert c[ch][-1] == pytest.approx(c[ch][0], abs=1e-6)
+
+
+# The lap's mechanical losses other than the friction brakes, from the model at the nodes (model.vehicle).
+ROAD_LOSSES = ("power_drag", "power_rolling", "power_tyre_slip", "power_diff")
+
+
+def road_losses_and_kinetic_energy_kwh(car, sol) -> tuple[float, float]:
+    """(drag + rolling + tyre-slip + differential losses, the rise of the kinetic energy) over the lap, kWh:
+    the model's loss powers and d(KE)/dt (from its state derivatives) at the stored node states, inputs and
+    loads, integrated with the lap's quadrature."""
+    c = sol.channels
+    model = VehicleModel(car)
+    x = np.vstack([c["u"], c["v"], c["yaw_rate"], c["wheel_speed"].T, c["t_batt_c"] + 273.15, c["soc"]])
+    inp = np.vstack([c["steer"], c["torque_drive"] + c["torque_regen"], c["torque_brake"]])
+    n = x.shape[1]
+    args = (x, inp, c["normal_load"].T, np.tile(np.asarray(default_params(car))[:, None], (1, n)))
+    out = dict(zip(model.outputs.name_out(), model.outputs.map(n)(*args), strict=True))
+    xdot = np.asarray(model.ode.map(n)(*args)[0])
+    b, w = car.body, car.wheels
+    inertia = [w.wheel_inertia_front_kgm2] * 2 + [w.wheel_inertia_rear_kgm2] * 2
+    ke_rate = (b.mass_kg * (x[0] * xdot[0] + x[1] * xdot[1]) + b.yaw_inertia_kgm2 * x[2] * xdot[2]
+               + sum(inertia[i] * x[3 + i] * xdot[3 + i] for i in range(4)))
+    road = sum(sol.integrate_t(np.asarray(out[name]).ravel()) for name in ROAD_LOSSES)
+    return road / 3.6e6, sol.integrate_t(ke_rate) / 3.6e6
+
+
+@pytest.mark.parametrize("name", ["free", "cap80", "power250", "dtcap"])
+def test_braking_energy_splits_by_axle_and_the_lap_energy_balance_closes(problem, laps, name):
+    """Gen2 regenerates only at the rear.  The motor's net shaft work (Gen2's RESS power is its shaft power:
+    propel_kwh - regen_kwh) is the friction brakes' energy, the road losses and the kinetic energy's rise:
+    node by node, so to rounding with the lap's quadrature; over a closed lap the kinetic energy comes back to
+    its start, so its integrated rise is zero within the collocation's accuracy.  Measured on these laps:
+    0.08 % to 0.76 % of the drive energy (2.3 % on a gen3-paper lap on this mesh), from the quadrature of
+    d(KE)/dt over intervals up to 100 m long; the bound is 2 %."""
+    sol = laps[name]
+    _ok(sol)
+    car = problem.car
+    assert car.driveline.powertrain_efficiency == 1.0 and not car.has_front_motor
+    assert sol.regen_front_kwh == 0.0
+    # The two axles' shares are integrals of parts of the same power: they add up to rounding.
+    assert sol.regen_rear_kwh == pytest.approx(sol.regen_kwh, rel=1e-12)
+    assert sol.regen_kwh > 0.1 and sol.friction_brake_kwh > 0.05
+    assert sol["power_friction_brake"].min() >= -1e-6          # friction torque never drives a wheel
+    road_kwh, kinetic_kwh = road_losses_and_kinetic_energy_kwh(car, sol)
+    work_kwh = sol.propel_kwh - sol.regen_kwh
+    assert work_kwh - sol.friction_brake_kwh - road_kwh == pytest.approx(kinetic_kwh, abs=1e-8 * sol.propel_kwh)
+    assert abs(kinetic_kwh) < 2e-2 * sol.propel_kwh
 
 
 def test_tighter_energy_cap_is_slower_with_more_lift_and_coast(laps):

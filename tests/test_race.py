@@ -5,10 +5,12 @@ from __future__ import annotations
 import math
 
 import pytest
-from race_synthetic import race_spec, synthetic_surrogate
+from race_checks import check_plan, check_verdict
+from race_synthetic import heat, lap_time, race_spec, synthetic_surrogate
 
 from fe_strategy.errors import UserError
-from fe_strategy.strategy.race import PlanState, RacePlan, compare_uniform, plan_race_dp, uniform_curve
+from fe_strategy.strategy.race import NoPlanError, PlanState, RacePlan, compare_uniform, plan_race_dp, uniform_curve
+from fe_strategy.strategy.race.verdict import ENERGY_MARGIN_KWH, SOC_MARGIN, WINDOW_MARGIN_S
 from fe_strategy.strategy.stint_plan import plan_race
 from fe_strategy.strategy.surrogate import SurrogateDomainError
 
@@ -36,9 +38,15 @@ def test_uniform_plan_is_the_special_case(sur, free_plan):
     assert all(abs(lp.energy_kwh - uni.energy_per_lap_kwh) <= 0.01 for lp in free_plan.plan)
 
 
-def test_tightening_the_limit_never_gives_more_laps(sur, free_plan):
+@pytest.fixture(scope="module")
+def limited_plans(sur):
+    """The plans with the limits 65, 60 and 55 degC, by limit."""
+    return {limit: plan_race_dp(race_spec(t_batt_limit_c=limit), sur, **COARSE) for limit in (65.0, 60.0, 55.0)}
+
+
+def test_tightening_the_limit_never_gives_more_laps(free_plan, limited_plans):
     # Every one of these limits has a plan (a planner that fails is a failure here, not "no laps").
-    plans = [free_plan, *(plan_race_dp(race_spec(t_batt_limit_c=limit), sur, **COARSE) for limit in (65.0, 60.0, 55.0))]
+    plans = [free_plan, *limited_plans.values()]
     laps = [p.laps_completed for p in plans]
     assert all(a >= b for a, b in zip(laps, laps[1:], strict=False)) and laps[-1] < laps[0]
     # On the same laps, a tighter limit is never faster.
@@ -156,3 +164,100 @@ def test_compare_uniform_on_the_same_surrogate(sur, free_plan):
     assert on_pack["laps_evaluated"] == uni["laps"]
     assert on_pack["below_floor_from_lap"] is None and on_pack["above_limit_from_lap"] is None
     assert all(set(d) == {"lap", "laps", "why"} for d in uni["differences"])
+
+
+# What limits the plan (``RacePlan.limit``, fe_strategy/strategy/race/verdict.py): one synthetic race per verdict.
+# check_verdict (tests/race_checks.py) recomputes from the plan's own laps which limits bind and checks that the
+# verdict names the first of them with the plan's numbers; each test adds the verdict's numbers against ones known
+# from the synthetic surrogate.
+
+def _checked(spec, plan, kind: str):
+    """``plan`` after the checks of tests/race_checks.py, with the verdict ``kind``."""
+    d = plan.to_dict()
+    check_plan(d, spec)
+    assert check_verdict(d, spec) == kind, plan.limit.text
+    return plan
+
+
+def test_verdict_rules_when_the_usable_energy_binds(free_plan):
+    limit = _checked(race_spec(), free_plan, "rules").limit
+    assert limit.binding == ["rules"]                  # 80 degC and the 54 kWh pack are far away
+    assert limit.numbers["energy_available_kwh"] == 52.0
+    assert 0.0 <= limit.numbers["energy_unused_kwh"] <= ENERGY_MARGIN_KWH
+    assert limit.numbers["peak_t_batt_c"] < 80.0 - 5.0
+
+
+def test_verdict_temperature_when_the_limit_leaves_energy_unused(free_plan, limited_plans):
+    limit_c = 60.0
+    assert free_plan.peak_t_batt_c > limit_c + 5.0
+    plan = _checked(race_spec(t_batt_limit_c=limit_c), limited_plans[limit_c], "temperature")
+    numbers = plan.limit.numbers
+    assert numbers["t_batt_limit_c"] == limit_c and numbers["peak_t_batt_c"] == pytest.approx(limit_c, abs=0.05)
+    assert numbers["peak_lap"] in numbers["limit_laps"]
+    # The energy the limit keeps from being used: more than one DP energy step of the 52 kWh.
+    assert numbers["energy_unused_kwh"] == pytest.approx(52.0 - sum(lp.energy_kwh for lp in plan.plan), abs=1e-9)
+    assert numbers["energy_unused_kwh"] > COARSE["energy_step_kwh"]
+    assert "the limit 60 degC" in plan.limit.text
+
+
+def test_verdict_pack_when_the_soc_floor_binds():
+    # SOC drop E / 45 per kWh of E: above the 5 % floor the pack delivers 0.95 x 45 = 42.75 kWh of the 52.
+    spec = race_spec(soc_floor=0.05)
+    plan = _checked(spec, plan_race_dp(spec, synthetic_surrogate(pack_kwh=45.0), **COARSE), "pack")
+    numbers = plan.limit.numbers
+    assert numbers["pack_delivers_kwh"] == pytest.approx(0.95 * 45.0, abs=0.01)
+    assert numbers["soc_min"] == pytest.approx(0.05, abs=SOC_MARGIN)
+    assert numbers["energy_unused_kwh"] == pytest.approx(52.0 - 0.95 * 45.0, abs=0.05)
+    assert any("delivers only" in note for note in plan.notes)       # the pack note is kept
+
+
+def test_verdict_window_when_one_more_lap_does_not_fit():
+    # A 47 kWh pack (44.65 kWh above the floor) is enough to finish line 33 just after 45 min but not for 35 laps:
+    # the plan slows to the window and leaves energy that neither the pack floor nor the limit holds back.
+    spec = race_spec(soc_floor=0.05)
+    plan = _checked(spec, plan_race_dp(spec, synthetic_surrogate(pack_kwh=47.0), **COARSE), "window")
+    numbers = plan.limit.numbers
+    assert 0.0 <= numbers["window_after_s"] <= WINDOW_MARGIN_S
+    assert numbers["soc_min"] > 0.05 + SOC_MARGIN and numbers["energy_unused_kwh"] > ENERGY_MARGIN_KWH
+
+
+def _coolest_chain_by_hand(e_kwh: float, pack_kwh: float, t0: float = 30.0):
+    """The synthetic race's coolest chain from the synthetic functions (not the surrogate): laps to finish
+    45 min + 1 lap at e_kwh per lap, and SOC and temperature after each lap."""
+    t_lap = float(lap_time(e_kwh))
+    m = next(k for k in range(1, 200) if k * t_lap >= 2700.0 + 1e-3)
+    soc, temp, socs, temps = 1.0, t0, [], []
+    for _ in range(m + 1):
+        soc, temp = soc - e_kwh / pack_kwh, temp + float(heat(e_kwh, soc, temp))
+        socs.append(soc)
+        temps.append(temp)
+    return m + 1, socs, temps
+
+
+@pytest.mark.parametrize(("kind", "race", "pack_kwh"), [
+    ("temperature", {"t_batt_limit_c": 50.0}, 54.0),
+    ("rules", {"usable_energy_kwh": 30.0}, 54.0),
+    ("pack", {"soc_floor": 0.05}, 35.0),
+])
+def test_no_plan_says_which_limit_makes_the_race_infeasible(kind, race, pack_kwh):
+    spec = race_spec(**race)
+    with pytest.raises(NoPlanError, match=f"no plan completes the race .*: {kind}: even the coolest lap chain") as exc:
+        plan_race_dp(spec, synthetic_surrogate(pack_kwh=pack_kwh), **COARSE)
+    verdict = exc.value.verdict
+    assert verdict.kind == kind and verdict.binding[0] == kind
+    assert len(str(exc.value).splitlines()) == 1
+    numbers = verdict.numbers
+    e_low = 1.2                                          # the lowest energy of the synthetic race-mode domain
+    assert numbers["chain_energy_per_lap_kwh"]["race"] == e_low
+    laps, socs, temps = _coolest_chain_by_hand(e_low, pack_kwh)
+    first = numbers["passed_on_lap"][kind]
+    if kind == "rules":                                  # the energy drawn passes 30 kWh on lap 26 (26 x 1.2 > 30)
+        assert first == math.floor(30.0 / e_low) + 1
+        assert numbers["chain_laps"] == laps and numbers["chain_energy_kwh"] == pytest.approx(laps * e_low)
+    if kind == "pack":                                   # the SOC passes the floor: 1 - k 1.2 / 35 < 0.05
+        assert first == next(k for k, s in enumerate(socs, 1) if s < 0.05)
+    if kind == "temperature":                            # the surrogate's fit against the synthetic heat, 0.3 K
+        assert numbers["chain_laps"] == laps and numbers["chain_complete"]
+        assert numbers["peak_t_batt_c"] == pytest.approx(max(temps), abs=0.3)
+        assert abs(first - next(k for k, t in enumerate(temps, 1) if t > 50.0)) <= 1
+        assert f"{numbers['peak_t_batt_c']:.2f} degC" in str(exc.value)

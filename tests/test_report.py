@@ -80,7 +80,7 @@ def test_lap_metrics_on_a_lap(lap):
     assert lap.time_mean_where(ch["s"], np.zeros_like(ch["s"], dtype=bool)) == 0.0
     np.testing.assert_array_equal(lap.battery_heat_w, ch["q_irr"] + ch["q_rev"])
     np.testing.assert_array_equal(lap.longitudinal_accel_ms2, ch["ax"])
-    assert lap.front_regen_kwh == 0.0  # Gen2 has no front motor
+    assert lap.regen_front_kwh == 0.0  # Gen2 has no front motor
     assert lap.top_speed_ms == float(np.max(ch["u"]))
     assert lap.battery_temp_end_c == float(ch["t_batt_c"][-1])
     release = lap.drive_power_release
@@ -88,15 +88,31 @@ def test_lap_metrics_on_a_lap(lap):
     assert tuple(release) == (release.distance_m, release.rate_pct_per_m)
 
 
-def test_front_regen_counts_only_the_front_motor_regenerating(lap):
+def test_regen_splits_by_axle_in_the_ratio_of_the_motors_regenerating(lap):
     import dataclasses
 
     ch = dict(lap.channels)
-    ch["power_motor_front"] = np.full_like(ch["s"], -3.6e6)     # 1 kWh per second of lap regenerated
+    rear_regen_w = np.maximum(-ch["power_motor_rear"], 0.0)
+    assert lap.regen_rear_kwh == pytest.approx(lap.regen_kwh, rel=1e-12)      # Gen2: all of it at the rear
+    # A front MGU taking 3.6 MW of shaft power all lap, RESS power 0.9 of the shaft power on both axles.
+    ch["power_motor_front"] = np.full_like(ch["s"], -3.6e6)
+    ch["power_regen_ress"] = 0.9 * (3.6e6 + rear_regen_w)
     front = dataclasses.replace(lap, channels=ch)
-    assert front.front_regen_kwh == pytest.approx(lap.lap_time_s, rel=1e-9)
-    ch["power_motor_front"] = -ch["power_motor_front"]            # driving: nothing regenerated
-    assert dataclasses.replace(lap, channels=ch).front_regen_kwh == 0.0
+    assert front.regen_front_kwh == pytest.approx(0.9 * lap.lap_time_s, rel=1e-9)   # 1 kWh per s of shaft power
+    assert front.regen_rear_kwh == pytest.approx(0.9 * lap.integrate_t(rear_regen_w) / 3.6e6, rel=1e-9)
+    assert front.regen_front_kwh + front.regen_rear_kwh == pytest.approx(front.regen_kwh, rel=1e-12)
+    ch["power_motor_front"] = -ch["power_motor_front"]            # driving: nothing regenerated in front
+    ch["power_regen_ress"] = 0.9 * rear_regen_w
+    assert dataclasses.replace(lap, channels=ch).regen_front_kwh == 0.0
+
+
+def test_friction_brake_energy_is_the_time_integral_of_its_power(lap):
+    import dataclasses
+
+    ch = dict(lap.channels)
+    assert lap.friction_brake_kwh > 0.0
+    ch["power_friction_brake"] = np.full_like(ch["s"], 3.6e6)     # 1 kWh per second of lap
+    assert dataclasses.replace(lap, channels=ch).friction_brake_kwh == pytest.approx(lap.lap_time_s, rel=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------------

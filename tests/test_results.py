@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 
 import h5py
 import numpy as np
@@ -84,6 +85,47 @@ def test_round_trip_solve_file_show_json(cli, fake_problem, write_study, tmp_pat
     # The table form shows the same cases.
     code, stdout, _ = cli("show", out)
     assert code == 0 and "ref2" in stdout and f"{ref1['lap_time_s']:.3f}" in stdout
+
+
+BRAKING_FIGURES = ("regen_front_kwh", "regen_rear_kwh", "friction_brake_kwh")
+
+
+def test_show_case_gives_the_regen_by_axle_and_the_friction_brake_energy(cli, fake_problem, write_study, tmp_path):
+    """`show --case ID [--json]` gives each lap's regen through the front and the rear MGU and the friction
+    brakes' energy, stored with the case; a file written before these figures shows null / "-"."""
+    import dataclasses
+
+    study = write_study(CASES, name="axles")
+    out = tmp_path / "axles.h5"
+    assert cli("solve", study, "--out", out)[0] == 0
+    lap = direct_solutions(fake_problem, study)["ref1"]
+    # The fake car has no front MGU: move a third of the rear motor's regenerating shaft power to one.
+    ch = dict(lap.channels)
+    third_w = np.maximum(-ch["power_motor_rear"], 0.0) / 3.0
+    ch["power_motor_front"], ch["power_motor_rear"] = -third_w, ch["power_motor_rear"] + third_w
+    spec = results.read_summary(out, "ref1").spec
+    results.write_case(out, "front", spec=spec, spec_hash="h", solution=dataclasses.replace(lap, channels=ch), index=3)
+    code, stdout, err = cli("show", out, "--case", "front", "--json")
+    assert code == 0, err
+    (row,) = json.loads(stdout)
+    assert row["regen_front_kwh"] == pytest.approx(lap.regen_kwh / 3.0, rel=1e-12)
+    assert row["regen_front_kwh"] + row["regen_rear_kwh"] == pytest.approx(row["regen_kwh"], rel=1e-12)
+    assert row["friction_brake_kwh"] == pytest.approx(lap.friction_brake_kwh, rel=1e-12)
+    assert row["friction_brake_kwh"] > 0
+    code, stdout, err = cli("show", out, "--case", "front")
+    assert code == 0, err
+    for key in BRAKING_FIGURES:
+        assert re.search(rf"{key}\s*│\s*{re.escape(format(row[key], 'g'))}\s*│", stdout), key
+    # A case stored before the figures existed.
+    with h5py.File(out, "a") as f:
+        for key in BRAKING_FIGURES:
+            del f["cases/ref1"].attrs[key]
+    (old,) = json.loads(cli("show", out, "--case", "ref1", "--json")[1])
+    assert [old[key] for key in BRAKING_FIGURES] == [None] * 3 and old["regen_kwh"] == pytest.approx(lap.regen_kwh)
+    code, stdout, err = cli("show", out, "--case", "ref1")
+    assert code == 0, err
+    for key in BRAKING_FIGURES:
+        assert re.search(rf"{key}\s*│\s*-\s*│", stdout), key
 
 
 def test_file_schema(fake_problem, write_study, tmp_path):

@@ -174,7 +174,9 @@ def test_regeneration_and_battery_shape_are_case_fields_and_nlp_parameters():
     car = by_id["car"].car
     own = by_id["car"].conditions
     assert (own.regen_share, own.brake_bias_front, own.entropic_scale, own.low_soc_resistance_factor) == \
-        (car.driveline.regen_share, car.driveline.brake_bias_front, 1.0, 1.0) == (0.65, 0.6, 1.0, 1.0)
+        (car.driveline.regen_share, car.driveline.brake_bias_front, car.battery.entropic_scale,
+         car.battery.low_soc_resistance_factor)
+    assert own.regen_share == 0.65   # sec. 4.4
     assert by_id["krnone"].conditions.regen_share == 0.65 and by_id["kr0.5"].conditions.regen_share == 0.5
     params = dict(zip(PARAMETERS, by_id["set"].conditions.params(car), strict=True))
     assert (params["regen_share"], params["brake_bias_front"], params["entropic_scale"],
@@ -183,6 +185,24 @@ def test_regeneration_and_battery_shape_are_case_fields_and_nlp_parameters():
     moved = by_id["set"].conditions.car(car)
     assert (moved.driveline.regen_share, moved.driveline.brake_bias_front, moved.battery.entropic_scale,
             moved.battery.low_soc_resistance_factor) == (0.4, 0.7, 1.5, 2.0)
+
+
+def test_resistance_factor_multiplies_the_resistance_scale_in_use():
+    """sec. 4.3.3's R + 20 % on a fitted car: the NLP's scale is the car's (or the case's) times the factor."""
+    spec = parse_study({"name": "r", "track": "test_circuit", "car": "gen2-fit",
+                        "cases": [{"id": "car"}, {"id": "up", "resistance_factor": 1.2},
+                                  {"id": "set", "resistance_scale": 0.5, "resistance_factor": 1.2}]})
+    by_id = {c.case_id: c for c in resolve_study(spec).cases}
+    car = by_id["car"].car
+    fitted = car.battery.resistance_scale
+    assert fitted != 1.0   # a fitted car: a factor and an absolute scale of 1.2 differ
+    scales = {cid: dict(zip(PARAMETERS, c.conditions.params(car), strict=True))["resistance_scale"]
+              for cid, c in by_id.items()}
+    assert scales == pytest.approx({"car": fitted, "up": 1.2 * fitted, "set": 0.6})
+    assert by_id["up"].conditions.car(car).battery.resistance_scale == pytest.approx(1.2 * fitted)
+    with pytest.raises(UserError, match="resistance_factor"):
+        resolve_study(parse_study({"name": "r", "track": "test_circuit", "car": "gen2",
+                                   "cases": [{"id": "bad", "resistance_factor": 0.0}]}))
 
 
 def test_mesh_override_and_car_overrides():

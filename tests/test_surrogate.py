@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from conftest import FakeLapProblem
+from race_checks import check_plan, check_verdict
 
 from fe_strategy.strategy.surrogate import SurrogateDomainError, TensorPoly, read_surrogate
 from fe_strategy.strategy.surrogate_build import build_surrogate
@@ -191,3 +192,50 @@ def test_the_surrogates_lap_time_fit_never_rises_with_energy():
     same = TensorPoly.fit("race.lap_time_s", ("energy_kwh",), e[:, None], laps, (5,))
     np.testing.assert_array_equal(plain.coef, same.coef)
     assert np.isnan(plain.free_rmse)
+
+
+def test_coarse_build_thins_the_grid_and_the_race_command_plans_on_it(tmp_path, fake_problem, cli):
+    # The coarse build (``surrogate build --coarse``; tests/test_race_files.py) solves every second energy cap
+    # from the lowest, on every second SOC and temperature point with the ends kept, and names the race file's
+    # fingerprint so that `race` takes it; the plan says what limits it, and that the surrogate is coarse.
+    from fe_strategy.strategy.race_spec import COARSE_MESH_INTERVALS, load_race
+    from fe_strategy.strategy.surrogate import default_surrogate_path, surrogate_fingerprint
+
+    race_file = tmp_path / "c.toml"
+    race_file.write_text(RACE.replace("energy_caps_kwh = [0.3, 0.4, 0.5, 0.6]",
+                                      "energy_caps_kwh = [0.6, 0.3, 0.4, 0.5, 0.35]")
+                         .replace("soc0 = [0.2, 0.6, 1.0]", "soc0 = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]")
+                         .replace("t_batt0_c = [25.0, 45.0, 62.0]", "t_batt0_c = [25.0, 35.0, 45.0, 55.0, 62.0]")
+                         .replace("mesh_intervals = 20\n", ""))
+    spec = load_race(race_file)
+    grid = spec.surrogate.coarse()
+    assert grid.energy_caps_kwh == [0.3, 0.4, 0.6] and grid.soc0 == [0.0, 0.4, 0.8, 1.0]
+    assert grid.t_batt0_c == [25.0, 45.0, 62.0] and grid.mesh_intervals == COARSE_MESH_INTERVALS
+    assert default_surrogate_path(spec, coarse=True).name == "t_surrogate_coarse.h5"
+    out = tmp_path / "coarse.h5"
+    built = build_surrogate(race_file, out, problem_factory=FakeLapProblem, coarse=True)
+    assert not built.failed
+    solved_caps = {c.energy_cap_kwh for c, _ in FakeLapProblem.calls if c.delta_t_cap_k is None}
+    assert solved_caps == {None, 0.3, 0.4, 0.6}
+    meta = built.surrogate.meta
+    assert meta["mesh_intervals"] == COARSE_MESH_INTERVALS and meta["coarse"]["soc0"] == grid.soc0
+    assert meta["fingerprint"] == surrogate_fingerprint(spec)
+    (s_lo, s_hi), (t_lo, t_hi) = built.surrogate.state_domain("race")
+    assert (s_lo, s_hi, t_lo, t_hi) == (0.0, 1.0, 25.0, 62.0)          # the race file's domain
+    code, text, err = cli("race", race_file, "--surrogate", out, "--json")
+    assert code == 0, err
+    d = json.loads(text)
+    check_plan(d, spec)
+    check_verdict(d, spec)
+    assert any("coarse build" in note for note in d["notes"])
+    code, text, err = cli("race", race_file, "--surrogate", out, "--figure", tmp_path / "p.png")
+    assert code == 0, err
+    assert f"what limits the plan: {d['limit']['kind']}:" in " ".join(text.split())
+    # No plan: one line on stderr (exit 2) saying which limit, and with --json the same as an object on stdout.
+    starved = tmp_path / "starved.toml"
+    starved.write_text(race_file.read_text().replace("usable_energy_kwh = 6.0", "usable_energy_kwh = 1.0"))
+    code, text, err = cli("race", starved, "--surrogate", out, "--json")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "rules: even the coolest lap chain" in err
+    d = json.loads(text)
+    assert d["plan"] is None and d["limit"]["kind"] == "rules"
+    assert d["limit"]["chain_energy_kwh"] > d["limit"]["energy_available_kwh"] == 1.0

@@ -179,7 +179,7 @@ def test_peak_lateral_acceleration_is_plausible(name):
 
 
 @pytest.mark.parametrize("name, speed",
-                         [("gen2", 30.0), ("gen2", 40.0), ("gen3-paper", 40.0), ("gen3", 50.0)])
+                         [("gen2", 30.0), ("gen2", 40.0), ("gen2-fit", 40.0), ("gen3-paper", 40.0), ("gen3", 50.0)])
 def test_steady_cornering_is_a_stable_equilibrium(name, speed):
     car = load_car(name)
     sc = simulate.steady_cornering(car, speed)
@@ -197,8 +197,9 @@ def test_steady_cornering_is_a_stable_equilibrium(name, speed):
     # and a small disturbance of the lateral velocity and yaw rate dies away (no drift state)
     kick = np.zeros_like(y0)
     kick[1], kick[2] = 0.05, 0.005
-    y2 = sim.run(y0 + kick, [(0.5, inp)])
-    assert abs(y2[1] - y0[1]) < 0.5 * kick[1] and abs(y2[2] - y0[2]) < 0.5 * kick[2]
+    # (a lightly damped yaw oscillation on the fitted cars: at 0.5 s it can be near a peak, by 2 s it is gone)
+    y2 = sim.run(y0 + kick, [(2.0, inp)])
+    assert abs(y2[1] - y0[1]) < 0.1 * kick[1] and abs(y2[2] - y0[2]) < 0.1 * kick[2]
 
 
 def test_performance_figures():

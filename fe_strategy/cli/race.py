@@ -52,7 +52,7 @@ def race_cmd(
     no_refine: bool = typer.Option(False, "--no-refine", help="Skip the refinement check."),
 ) -> None:
     """Lap-by-lap plan (mode, energy, lap time, SOC, battery temperature) with the most laps in the least time."""
-    from fe_strategy.strategy.race import PlanState, compare_uniform, plan_race_dp
+    from fe_strategy.strategy.race import NoPlanError, PlanState, compare_uniform, plan_race_dp
     from fe_strategy.strategy.race_spec import load_race
     from fe_strategy.strategy.surrogate import default_surrogate_path, read_surrogate, surrogate_fingerprint
 
@@ -75,7 +75,13 @@ def race_cmd(
                           time_s=_number(time_s, "--time-s", 0.0, 36000.0) or 0.0,
                           energy_left_kwh=_number(energy_left, "--energy-left-kwh", 0.0, 200.0),
                           attack_left=_whole_number(attack_left, "--attack-left", 0, 5))
-    plan = plan_race_dp(spec, sur, start, refine=False if (no_refine or replan) else None)
+    try:
+        plan = plan_race_dp(spec, sur, start, refine=False if (no_refine or replan) else None)
+    except NoPlanError as exc:
+        if as_json and exc.verdict is not None:   # the one line on stderr (exit 2), and why as JSON on stdout
+            typer.echo(json.dumps({"error": str(exc), "plan": None, "limit": exc.verdict.to_dict()},
+                                  allow_nan=False, default=lambda x: None))
+        raise
     if as_json:
         typer.echo(json.dumps(plan.to_dict(), allow_nan=False, default=lambda x: None))
         return
@@ -94,6 +100,8 @@ def race_cmd(
                   f"peak battery temperature {plan.peak_t_batt_c:.2f} degC (limit {limit}); "
                   f"SOC at the end {plan.plan[-1].soc_end:.3f} (floor {spec.race.soc_floor:g}); "
                   f"planned in {plan.solve_time_s:.2f} s")
+    if plan.limit is not None:
+        console.print(f"what limits the plan: {escape(plan.limit.text)}")
     pol = plan.grid.get("polish") or {}
     if pol.get("polished"):
         console.print(f"DP (grid {plan.grid['energy_step_kwh']:g} kWh, {plan.grid['temperature_step_k']:g} K) "

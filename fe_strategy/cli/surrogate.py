@@ -28,11 +28,13 @@ _RACE = typer.Argument(..., metavar="RACE.toml", help="Race file (docs/race-stra
 def surrogate_build(
     race: Path = _RACE,
     out: Path = typer.Option(None, "--out", metavar="FILE.h5", help="Surrogate file (default "
-                             "results/<race>_surrogate[_k<K>].h5)."),
+                             "results/<race>_surrogate[_coarse][_k<K>].h5)."),
     workers: str = typer.Option(None, "--workers", metavar="N", help="Solver processes on this machine."),
     scheduler: str = typer.Option(None, "--scheduler", metavar="ADDRESS", help="Dask scheduler tcp://HOST:PORT."),
     mesh_intervals: str = typer.Option(None, "--mesh-intervals", metavar="K", help="Coarse mesh for quick runs."),
     force: bool = typer.Option(False, "--force", help="Solve every lap again."),
+    coarse: bool = typer.Option(False, "--coarse", help="The race file's coarse grid (fewer energy caps, SOC "
+                                "and temperature points, a coarser mesh): for tests and quick looks."),
 ) -> None:
     """Solve the lap grid of the race file's [surrogate] table (resumable), fit the surrogate, store it."""
     from fe_strategy.strategy.surrogate import OUTPUT_UNITS
@@ -48,7 +50,7 @@ def surrogate_build(
     reporter = _RichReporter(_console(stderr=True))
     try:
         result = build_surrogate(race, out, workers=n, scheduler=scheduler, mesh_intervals=k, reporter=reporter,
-                                 force=force)
+                                 force=force, coarse=coarse)
     except KeyboardInterrupt:
         print("interrupted: the laps solved so far are stored; run the same command again to resume", file=sys.stderr)
         raise typer.Exit(130) from None

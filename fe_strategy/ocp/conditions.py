@@ -93,6 +93,10 @@ class LapConditions:
         None, unit="-", doc="multiplier on the battery resistance R(SOC) (sec. 4.3.3; default: the car's)",
         allowed="a number in (0, 5] or \"none\" (the car's)", low=0.0, low_open=True, high=5.0, none_word=True,
         distance_scale=0.5, grid_prefix="r", model_parameter=True)
+    resistance_factor: float = _condition(
+        1.0, unit="-", doc="factor on the resistance scale in use (the car's or resistance_scale): sec. 4.3.3's "
+        "R(SOC) + 20 % is 1.2 whatever the car's fitted scale", allowed="a number in (0, 5]", low=0.0,
+        low_open=True, high=5.0, distance_scale=0.5, grid_prefix="rf")
     cooling_scale: float | None = _condition(
         None, unit="-", doc="multiplier on the battery cooling h A (default: the car's)",
         allowed="a number in (0, 100] or \"none\" (the car's)", low=0.0, low_open=True, high=100.0,
@@ -183,14 +187,17 @@ class LapConditions:
     def params(self, car):
         """The NLP parameter vector of these conditions (order: ``PARAMETERS``)."""
         c = self.resolve(car)
-        battery = [c.t_ambient_c + 273.15, c.resistance_scale, c.cooling_scale, c.t_batt0_c + 273.15, c.soc0]
+        battery = [c.t_ambient_c + 273.15, c.resistance_scale * c.resistance_factor, c.cooling_scale,
+                   c.t_batt0_c + 273.15, c.soc0]
         return np.array([*battery, *(getattr(c, n) for n in model_parameters.NAMES)], dtype=float)
 
     def car(self, car):
         """``car`` with these conditions' model-parameter values (numbers): what the NLP's parameters make
         of it, for guesses and checks outside the NLP."""
         c = self.resolve(car)
-        return model_parameters.apply(car, {n: getattr(c, n) for n in MODEL_CONDITIONS})
+        values = {n: getattr(c, n) for n in MODEL_CONDITIONS}
+        values["resistance_scale"] *= c.resistance_factor
+        return model_parameters.apply(car, values)
 
     def check_track(self, car, w_left_m, w_right_m) -> None:
         """A width offset that leaves the track narrower than the car anywhere is an error."""

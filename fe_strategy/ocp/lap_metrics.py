@@ -3,8 +3,9 @@
 ``LapMetrics`` is a base class of ``fe_strategy.ocp.solution.LapSolution``.  It holds no data: it reads the
 solution's ``channels`` (SI units, one value per node) and uses its ``integrate_s``, ``integrate_t``,
 ``lap_time_s`` and ``lift_and_coast_m``.  (LapSolution itself has the lap's energies, heats and
-lift-and-coast distance: ``energy_kwh``, ``regen_kwh``, ``propel_kwh``, ``peak_heat_kw``,
-``heat_propel_kj``, ``heat_regen_kj``, ``lift_and_coast_m``.)
+lift-and-coast distance: ``energy_kwh``, ``regen_kwh`` (split by axle: ``regen_front_kwh``,
+``regen_rear_kwh``), ``propel_kwh``, ``friction_brake_kwh``, ``peak_heat_kw``, ``heat_propel_kj``,
+``heat_regen_kj``, ``lift_and_coast_m``.)
 """
 
 from __future__ import annotations
@@ -97,14 +98,6 @@ class LapMetrics:
             return np.asarray(ch["ax"], float)
         u = np.asarray(ch["u"], float)
         return u * np.gradient(u, ch["s"])
-
-    @property
-    def front_regen_kwh(self) -> float:
-        """Energy regenerated through the front axle's motor over the lap, kWh (0 without a front motor)."""
-        ch = self.channels
-        if "power_motor_front" not in ch:
-            return 0.0
-        return self.integrate_t(np.maximum(-np.asarray(ch["power_motor_front"], float), 0.0)) / J_PER_KWH
 
     @property
     def top_speed_ms(self) -> float:

@@ -8,7 +8,7 @@ from enum import StrEnum
 import numpy as np
 
 from fe_strategy.ocp.ipopt import OK_STATUSES, USER_STOP
-from fe_strategy.ocp.lap_metrics import TORQUE_TOL_NM, LapMetrics
+from fe_strategy.ocp.lap_metrics import J_PER_KWH, TORQUE_TOL_NM, LapMetrics
 from fe_strategy.ocp.variables import channel_units
 
 # Channels computed from the model's outputs at the nodes (the variables' own channels and units are
@@ -158,17 +158,51 @@ class LapSolution(LapMetrics):
     @property
     def energy_kwh(self) -> float:
         """Net RESS energy over the lap."""
-        return float(self.channels["energy_j"][-1]) / 3.6e6
+        return float(self.channels["energy_j"][-1]) / J_PER_KWH
 
     @property
     def regen_kwh(self) -> float:
         """RESS energy regenerated over the lap."""
-        return self.integrate_t(self.channels["power_regen_ress"]) / 3.6e6
+        return self.integrate_t(self.channels["power_regen_ress"]) / J_PER_KWH
 
     @property
     def propel_kwh(self) -> float:
         """RESS energy spent driving over the lap."""
-        return self.integrate_t(self.channels["power_drive_ress"]) / 3.6e6
+        return self.integrate_t(self.channels["power_drive_ress"]) / J_PER_KWH
+
+    @property
+    def regen_ress_by_axle_w(self) -> tuple[np.ndarray, np.ndarray]:
+        """(front, rear) RESS power regenerated through each axle's MGU at every node, W: ``power_regen_ress``
+        split in the ratio of the two motors' regenerating shaft powers (RESS = shaft power x efficiency on
+        either axle), so the two add up to it node by node; the front is zero without a front MGU."""
+        ch = self.channels
+        total = np.asarray(ch["power_regen_ress"], float)
+        rear = np.maximum(-np.asarray(ch["power_motor_rear"], float), 0.0)
+        front = np.maximum(-np.asarray(ch.get("power_motor_front", 0.0 * rear), float), 0.0)
+        shaft = front + rear
+        # 0 / 0 where neither motor regenerates: power_regen_ress is zero there too.
+        front_share = np.divide(front, shaft, out=np.zeros_like(shaft), where=shaft > 0.0)
+        return total * front_share, total * (1.0 - front_share)
+
+    @property
+    def regen_front_kwh(self) -> float:
+        """RESS energy regenerated through the front MGU over the lap (the brake pedal's regenerative
+        share on the front axle), kWh: the time integral of the front part of ``power_regen_ress``; 0
+        without a front MGU.  With ``regen_rear_kwh`` it adds up to ``regen_kwh``."""
+        return self.integrate_t(self.regen_ress_by_axle_w[0]) / J_PER_KWH
+
+    @property
+    def regen_rear_kwh(self) -> float:
+        """RESS energy regenerated through the rear MGU over the lap (brake pedal and regen paddle), kWh:
+        the time integral of the rear part of ``power_regen_ress``."""
+        return self.integrate_t(self.regen_ress_by_axle_w[1]) / J_PER_KWH
+
+    @property
+    def friction_brake_kwh(self) -> float:
+        """Energy dissipated in the friction brakes over the lap, kWh, at the wheels (not RESS energy): the
+        time integral of ``power_friction_brake``, minus each wheel's friction torque times its speed,
+        summed over the four wheels (``fe_strategy.model.vehicle``)."""
+        return self.integrate_t(self.channels["power_friction_brake"]) / J_PER_KWH
 
     @property
     def delta_t_k(self) -> float:

@@ -5,7 +5,8 @@
 * ``torques``: drive, brake-pedal and regen torque against distance, one panel per case (fig. 7, 17);
 * ``thermal``: irreversible and reversible heat generation and battery temperature (fig. 12, 15, 18);
 * ``gg``: G-G diagram from ax, ay (fig. 21);
-* ``energy``: cumulative RESS energy out while driving and regenerated, and the net energy (fig. 22);
+* ``energy``: cumulative RESS energy out while driving and regenerated, the regenerated energy by axle
+  (rear and front MGU), and the net energy (fig. 22);
 * ``time_delta``: time difference to the first case against distance (interpolated on s).
 
 Each takes the cases as ``PlotCase`` objects (a solved lap with its spec and colour) and the track or None,
@@ -54,6 +55,14 @@ class PlotCase:
     @property
     def ch(self) -> dict:
         return self.solution.channels
+
+    @property
+    def has_front_mgu(self) -> bool | None:
+        """The car has a front motor, from the stored car (None for a spec without the car's parameters)."""
+        car = self.spec.get("car")
+        if isinstance(car, dict) and "driveline.front_motor" in car:
+            return float(car["driveline.front_motor"]) >= 0.5
+        return None
 
 
 def _figure(width: float, height: float) -> Figure:
@@ -245,27 +254,43 @@ def gg_figure(cases: list[PlotCase], track=None) -> Figure:
     return fig
 
 
+def _regen_by_axle(ax, c: PlotCase) -> None:
+    """Cumulative RESS energy regenerated through the rear MGU (solid) and the front one (dashed; none drawn
+    for a lap that regenerated nothing in front, the legend says why)."""
+    sol, s = c.solution, c.ch["s"]
+    front_w, rear_w = sol.regen_ress_by_axle_w
+    if sol.regen_front_kwh > 0.0:
+        front = f"front {sol.regen_front_kwh:.3f} kWh"
+        ax.plot(s, _cumulative(sol, front_w) / 3.6e6, color=c.colour, lw=1.3, ls="--")
+    else:
+        front = "no front MGU" if c.has_front_mgu is False else "no front regen"
+    brakes = f"friction brakes {sol.friction_brake_kwh:.3f} kWh"
+    ax.plot(s, _cumulative(sol, rear_w) / 3.6e6, color=c.colour, lw=1.3,
+            label=f"{c.label}: rear {sol.regen_rear_kwh:.3f} kWh, {front}; {brakes}")
+
+
 def energy_figure(cases: list[PlotCase], track=None) -> Figure:
-    fig = _figure(12, 8.0)
-    ax_e, ax_net = fig.subplots(2, 1, sharex=True)
+    fig = _figure(12, 11.0)
+    ax_e, ax_axle, ax_net = fig.subplots(3, 1, sharex=True)
     for c in cases:
         sol, s = c.solution, c.ch["s"]
         ax_e.plot(s, _cumulative(sol, c.ch["power_drive_ress"]) / 3.6e6, color=c.colour, lw=1.3,
                   label=f"{c.label}: out {sol.propel_kwh:.3f}, regenerated {sol.regen_kwh:.3f} kWh")
         ax_e.plot(s, _cumulative(sol, c.ch["power_regen_ress"]) / 3.6e6, color=c.colour, lw=1.3, ls="--")
+        _regen_by_axle(ax_axle, c)
         ax_net.plot(s, c.ch["energy_j"] / 3.6e6, color=c.colour, lw=1.3, label=f"{c.label}: {sol.energy_kwh:.3f} kWh")
         cap = c.spec.get("energy_cap_kwh")
         if cap is not None:
             ax_net.axhline(cap, color=c.colour, lw=0.8, ls=":")
     ax_e.set_ylabel("cumulative RESS energy [kWh]\n(solid: out, dashed: regenerated)")
+    ax_axle.set_ylabel("cumulative RESS energy\nregenerated [kWh]\n(solid: rear MGU, dashed: front)")
     ax_net.set_ylabel("net RESS energy used [kWh]\n(dotted: the cap)")
-    for ax in (ax_e, ax_net):
+    for ax in (ax_e, ax_axle, ax_net):
         _grid(ax)
         _corner_marks(ax, track)
-    _legend(ax_e, len(cases), loc="upper left")
-    _legend(ax_net, len(cases), loc="upper left")
+        _legend(ax, len(cases), loc="upper left")
     _distance_axis(ax_net, cases)
-    fig.suptitle("Energy out of and back into the RESS", fontsize=12)
+    fig.suptitle("Energy out of and back into the RESS, and the regenerated energy by axle", fontsize=12)
     return fig
 
 

@@ -28,8 +28,15 @@ from fe_strategy.errors import UserError
 from fe_strategy.study.reading import StrictModel, validation_error
 from fe_strategy.study.spec import STUDY_NAME_RE
 
-__all__ = ["AttackSpec", "DPSpec", "EventSpec", "FanboostSpec", "FastChargeSpec", "RaceRules", "RaceSpec",
-           "SurrogateSpec", "load_race", "parse_race"]
+__all__ = ["COARSE_EVERY", "COARSE_MESH_INTERVALS", "AttackSpec", "DPSpec", "EventSpec", "FanboostSpec",
+           "FastChargeSpec", "RaceRules", "RaceSpec", "SurrogateSpec", "load_race", "parse_race"]
+
+
+#: The coarse surrogate (``SurrogateSpec.coarse``; ``surrogate build --coarse``, tests/test_race_files.py): the lap
+#: OCP on at most this many mesh intervals, and every COARSE_EVERY-th point of the energy caps (from the lowest),
+#: of the SOC grid and of the temperature grid (from the first, the last kept: the same domain).
+COARSE_MESH_INTERVALS = 40
+COARSE_EVERY = 2
 
 
 def _f(default: Any, doc: str, allowed: str, **kw) -> Any:
@@ -122,6 +129,20 @@ class SurrogateSpec(StrictModel):
         if not self.modes or len(set(self.modes)) != len(self.modes):
             raise ValueError("modes: give race and/or attack, each once")
         return self
+
+    def coarse(self) -> SurrogateSpec:
+        """The coarse grid of this one (COARSE_MESH_INTERVALS, COARSE_EVERY): fewer laps to solve, on a coarser
+        mesh, over the same SOC and temperature domain and from the same lowest energy cap (the uncapped lap is
+        the top of the domain either way)."""
+        def thin(values: list[float], keep_last: bool) -> list[float]:
+            ordered = sorted(values)
+            kept = ordered[::COARSE_EVERY]
+            return kept + [ordered[-1]] if keep_last and kept[-1] != ordered[-1] else kept
+
+        mesh = min(self.mesh_intervals or COARSE_MESH_INTERVALS, COARSE_MESH_INTERVALS)
+        return self.model_copy(update={"energy_caps_kwh": thin(self.energy_caps_kwh, False),
+                                       "soc0": thin(self.soc0, True), "t_batt0_c": thin(self.t_batt0_c, True),
+                                       "mesh_intervals": mesh})
 
 
 class DPSpec(StrictModel):

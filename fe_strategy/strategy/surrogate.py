@@ -174,11 +174,12 @@ def fit_mode(name: str, energy_kwh, lap_time_s, net_kwh, soc0, t0, delta_t, delt
     return models
 
 
-def default_surrogate_path(spec, mesh_intervals: int | None = None) -> Path:
-    """results/<race>_surrogate.h5 ([surrogate] output, relative to the working folder); _k<K> with K."""
-    if spec.surrogate.output and mesh_intervals is None:
+def default_surrogate_path(spec, mesh_intervals: int | None = None, coarse: bool = False) -> Path:
+    """results/<race>_surrogate.h5 ([surrogate] output, relative to the working folder); _coarse for the coarse
+    grid (``SurrogateSpec.coarse``), _k<K> with K."""
+    if spec.surrogate.output and mesh_intervals is None and not coarse:
         return Path(spec.surrogate.output)
-    suffix = f"_k{mesh_intervals}" if mesh_intervals is not None else ""
+    suffix = ("_coarse" if coarse else "") + (f"_k{mesh_intervals}" if mesh_intervals is not None else "")
     return Path("results") / f"{spec.name}_surrogate{suffix}.h5"
 
 

@@ -211,30 +211,43 @@ def _fit_capped(run, modes, models: dict, point_data: dict) -> int:
     return n_capped
 
 
-def _meta(spec, car, study, modes, consistency: list[float], n_capped: int, failed: list) -> dict:
-    """What the surrogate was built from, stored with it."""
+def _meta(spec, car, study, modes, consistency: list[float], n_capped: int, failed: list, fingerprint: str,
+          coarse: bool) -> dict:
+    """What the surrogate was built from, stored with it; ``fingerprint``: the race file's (a coarse build's too,
+    so that ``race`` accepts it), ``coarse``: the coarse grid it was built on instead."""
     track = study.track
-    return {"race": spec.name, "fingerprint": surrogate_fingerprint(spec), "car": car.name, "car_hash":
+    grid = spec.surrogate
+    return {"race": spec.name, "fingerprint": fingerprint, "car": car.name, "car_hash":
             car.content_hash(), "track": track.name, "lap_length_m": float(track.length_m),
             "t_ambient_c": spec.race.t_ambient_c, "mesh_intervals": study.mesh.intervals,
             "mesh_degree": study.mesh.degree, "power_kw": {m: _power_kw(spec, car, m) for m in modes},
             "battery_consistency_max_k": float(np.max(np.abs(consistency))) if consistency else None,
             "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "capped_solves": n_capped,
-            "failed": [list(f) for f in failed]}
+            "failed": [list(f) for f in failed],
+            "coarse": {"energy_caps_kwh": grid.energy_caps_kwh, "soc0": grid.soc0, "t_batt0_c": grid.t_batt0_c,
+                       "mesh_intervals": study.mesh.intervals} if coarse else None}
 
 
 def build_surrogate(race_path: str | Path, out: str | Path | None = None, *, workers: int = 1,
                     scheduler: str | None = None, mesh_intervals: int | None = None, problem_factory=None,
-                    reporter=None, backend=None, force: bool = False) -> BuildResult:
-    """Solve the lap grid (resumable), integrate the battery along it, fit, store under /surrogate."""
+                    reporter=None, backend=None, force: bool = False, coarse: bool = False) -> BuildResult:
+    """Solve the lap grid (resumable), integrate the battery along it, fit, store under /surrogate.
+
+    ``coarse``: on the race file's coarse grid (``SurrogateSpec.coarse``: fewer energy caps, SOC and temperature
+    points, a coarser mesh unless ``mesh_intervals`` is given), by default into results/<race>_surrogate_coarse.h5;
+    for tests and quick looks.
+    """
     from fe_strategy.strategy.race_spec import load_race
     from fe_strategy.study import store as results
     from fe_strategy.study.runner import run_study
 
     race_path = Path(race_path)
     spec = load_race(race_path)
+    fingerprint = surrogate_fingerprint(spec)
+    out = Path(out) if out is not None else default_surrogate_path(spec, mesh_intervals, coarse)
+    if coarse:
+        spec = spec.model_copy(update={"surrogate": spec.surrogate.coarse()})
     grid_spec = spec.surrogate
-    out = Path(out) if out is not None else default_surrogate_path(spec, mesh_intervals)
     results.check_results_file(out, must_exist=False)
     owned = None
     if scheduler is not None and backend is None:
@@ -267,7 +280,8 @@ def build_surrogate(race_path: str | Path, out: str | Path | None = None, *, wor
 
     models, point_data = _fit_uncapped(spec, per_mode, soc_grid, t_grid, battery, out, failed)
     n_capped = _fit_capped(run2, per_mode, models, point_data) if run2 is not None else 0
-    sur = Surrogate(models, _meta(spec, car, study1, per_mode, consistency, n_capped, failed), str(out))
+    meta = _meta(spec, car, study1, per_mode, consistency, n_capped, failed, fingerprint, coarse)
+    sur = Surrogate(models, meta, str(out))
     store_surrogate(out, sur, point_data)
     return BuildResult(sur, out, len(run1.solved) + (len(run2.solved) if run2 else 0),
                        len(run1.reused) + (len(run2.reused) if run2 else 0), failed, n_capped)

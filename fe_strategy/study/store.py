@@ -53,8 +53,10 @@ WEIGHTS_DATASET = "quadrature_weights"
 OK_STATUSES = ("optimal", "acceptable")
 #: A stored case with this status and the same spec hash is not solved again (unless --force).
 FINAL_STATUSES = ("optimal",)
-#: The lap figures stored as attributes (NaN for a case that is not a result).
-HEADLINE = ("lap_time_s", "energy_kwh", "regen_kwh", "propel_kwh", "delta_t_k", "peak_heat_kw")
+#: The lap figures stored as attributes (NaN for a case that is not a result, or from a file written before
+#: the figure was added): LapSolution properties, each unit in its name.
+HEADLINE = ("lap_time_s", "energy_kwh", "regen_kwh", "propel_kwh", "regen_front_kwh", "regen_rear_kwh",
+            "friction_brake_kwh", "delta_t_k", "peak_heat_kw")
 # Points on which a track's curvature and widths enter its fingerprint (a fixed grid: the hash does not
 # depend on the mesh).
 TRACK_SAMPLES = 4096
@@ -169,6 +171,9 @@ class CaseSummary:
     energy_kwh: float
     regen_kwh: float
     propel_kwh: float
+    regen_front_kwh: float          # RESS-side, through the front MGU (0 without one)
+    regen_rear_kwh: float           # RESS-side, through the rear MGU (pedal and paddle)
+    friction_brake_kwh: float       # dissipated in the friction brakes, at the wheels
     delta_t_k: float
     peak_heat_kw: float
     solve_time_s: float

@@ -100,7 +100,7 @@ def section_4_4(ctx: Context) -> tuple[list[Row], list[Finding]]:
 
     def regen():
         a, b = d().sol(g2), d().sol(g3)
-        fa, fb = a.front_regen_kwh, b.front_regen_kwh
+        fa, fb = a.regen_front_kwh, b.regen_front_kwh
         more = (b.regen_kwh / a.regen_kwh - 1) * 100 if a.regen_kwh > 0 else float("inf")
         return (f"regen {a.regen_kwh:.3f} kWh (Gen2) against {b.regen_kwh:.3f} kWh (Gen3), {more:+.0f} %; through the "
                 f"front axle {fa:.3f} and {fb:.3f} kWh (criterion: Gen3 +25 % or more, front axle carrying it)"), \

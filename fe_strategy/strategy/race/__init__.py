@@ -52,12 +52,19 @@ integrated at the charging power.
 ``refine_check`` (``planner``): the plan is made again on grids twice as fine in e and T; the race-time change
 is reported (``RacePlan.refinement``) and should be under 0.1 s.
 
+What limits the plan (``verdict``, ``RacePlan.limit``): the rules (the usable energy), the pack (the SOC floor)
+or the battery temperature, with numbers; with no plan, ``NoPlanError.verdict`` says which limit even the
+coolest lap chain passes.
+
 Modules, in the order a plan is made: ``plan`` (the result types), ``setup``, ``grid``, ``dp`` (backward
-recursion), ``forward``, ``search``, ``polish``, ``planner`` (``plan_race_dp``), ``uniform`` (the comparison).
+recursion), ``forward``, ``search``, ``polish``, ``verdict`` (what limits it), ``planner`` (``plan_race_dp``),
+``uniform`` (the comparison).
 """
 
-from fe_strategy.strategy.race.plan import LapPlan, PlanState, RacePlan
+from fe_strategy.strategy.race.plan import LapPlan, NoPlanError, PlanState, RacePlan
 from fe_strategy.strategy.race.planner import plan_race_dp
 from fe_strategy.strategy.race.uniform import compare_uniform, uniform_curve
+from fe_strategy.strategy.race.verdict import LimitVerdict
 
-__all__ = ["LapPlan", "PlanState", "RacePlan", "compare_uniform", "plan_race_dp", "uniform_curve"]
+__all__ = ["LapPlan", "LimitVerdict", "NoPlanError", "PlanState", "RacePlan", "compare_uniform", "plan_race_dp",
+           "uniform_curve"]

@@ -5,7 +5,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-__all__ = ["LapPlan", "PlanState", "PlannedLaps", "RacePlan"]
+from fe_strategy.errors import UserError
+
+__all__ = ["LapPlan", "NoPlanError", "PlanState", "PlannedLaps", "RacePlan"]
+
+
+class NoPlanError(UserError):
+    """No lap sequence inside the surrogate's domain finishes the race within the limits; ``verdict``: which limit
+    makes it infeasible, with numbers (``verdict.no_plan_verdict``), once the planner has added it."""
+
+    def __init__(self, message: str, verdict=None):
+        super().__init__(message)
+        self.verdict = verdict
 
 
 @dataclass(frozen=True)
@@ -60,6 +71,7 @@ class RacePlan:
     grid: dict = field(default_factory=dict)
     solve_time_s: float = 0.0
     soc_floor: float | None = None
+    limit: object | None = None   # what limits the plan (``verdict.LimitVerdict``)
 
     @property
     def peak_t_batt_c(self) -> float:
@@ -77,7 +89,8 @@ class RacePlan:
                 "plan": [lap.to_dict() for lap in self.plan], "from_lap": self.from_lap,
                 "energy_used_kwh": float(sum(lap.energy_kwh for lap in self.plan)),
                 "peak_t_batt_c": self.peak_t_batt_c, "refinement": self.refinement, "grid": self.grid,
-                "notes": self.notes, "solve_time_s": self.solve_time_s, "soc_floor": self.soc_floor}
+                "notes": self.notes, "solve_time_s": self.solve_time_s, "soc_floor": self.soc_floor,
+                "limit": self.limit.to_dict() if self.limit is not None else None}
 
 
 class PlannedLaps(list):

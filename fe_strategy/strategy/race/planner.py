@@ -6,10 +6,11 @@ import math
 import time
 
 from fe_strategy.errors import OptionError
-from fe_strategy.strategy.race.plan import PlannedLaps, PlanState, RacePlan
+from fe_strategy.strategy.race.plan import NoPlanError, PlannedLaps, PlanState, RacePlan
 from fe_strategy.strategy.race.polish import polish
 from fe_strategy.strategy.race.search import plan_with_soc_map
 from fe_strategy.strategy.race.setup import RaceSetup, make_setup, open_circuit_kwh, pack_note
+from fe_strategy.strategy.race.verdict import no_plan_verdict, plan_verdict
 from fe_strategy.strategy.surrogate import Surrogate
 
 __all__ = ["REFINE_TOL_S", "plan_race_dp"]
@@ -22,9 +23,15 @@ BINDING_LIMIT_K = 0.05
 
 def _solve(spec, sur: Surrogate, start: PlanState, energy_step_kwh: float, temperature_step_k: float,
            attack: bool, t_limit_c: float | None) -> tuple[RaceSetup, PlannedLaps, int, dict]:
-    """Set-up, DP with the SOC map taken along the plan, polish: (set-up, laps, lap count, polish summary)."""
+    """Set-up, DP with the SOC map taken along the plan, polish: (set-up, laps, lap count, polish summary).
+    Without a plan, a NoPlanError saying which limit makes the race infeasible, with numbers."""
     setup = make_setup(spec, sur, start, energy_step_kwh, temperature_step_k, attack, t_limit_c)
-    setup, laps, n = plan_with_soc_map(setup)
+    try:
+        setup, laps, n = plan_with_soc_map(setup)
+    except NoPlanError as exc:
+        verdict = no_plan_verdict(setup)
+        raise NoPlanError(f"{exc}: {verdict.text}; raise the usable energy or the temperature limit, or widen the "
+                          "surrogate's domain", verdict) from None
     laps, summary = polish(setup, laps, n)
     return setup, laps, n, summary
 
@@ -33,6 +40,11 @@ def _notes(setup: RaceSetup, laps: PlannedLaps) -> list[str]:
     """The set-up's notes, and why the plan is what it is: a pack that cannot deliver the usable energy, a
     temperature limit that binds."""
     notes = list(setup.notes)
+    coarse = setup.surrogate.meta.get("coarse")
+    if coarse:
+        notes.append(f"the surrogate is a coarse build (`surrogate build --coarse`: {coarse['mesh_intervals']} mesh "
+                     f"intervals, energy caps {', '.join(f'{e:g}' for e in coarse['energy_caps_kwh'])} kWh): for "
+                     "tests and quick looks, not for the race's numbers")
     if setup.energy_floor_kwh > 0:
         notes.append(pack_note(setup, open_circuit_kwh(setup)))
     hot = [lap.lap for lap in laps if setup.t_batt_limit_c is not None
@@ -81,7 +93,8 @@ def plan_race_dp(spec, sur: Surrogate, start: PlanState | None = None, *, attack
                           "attack_laps_per_activation": setup.laps_per_attack,
                           "dp_margin_below_limit_k": margins[0], "dp_margin_above_floor_soc": margins[1],
                           "polish": summary},
-                    soc_floor=spec.race.soc_floor)
+                    soc_floor=spec.race.soc_floor,
+                    limit=plan_verdict(setup, laps, margins, summary.get("polished", False)))
     if refine if refine is not None else spec.dp.refine_check:
         fine = _solve(spec, sur, start, energy_step / 2, temperature_step / 2, attack, t_limit_c)
         plan.refinement = _refinement(plan, laps, n, summary, fine)

@@ -27,7 +27,7 @@ from fe_strategy.strategy.race.grid import (
     start_row,
     start_rule_state,
 )
-from fe_strategy.strategy.race.plan import LapPlan, PlannedLaps
+from fe_strategy.strategy.race.plan import LapPlan, NoPlanError, PlannedLaps
 from fe_strategy.strategy.race.setup import RaceSetup, drawn_to, remap_soc, uniform_estimate
 from fe_strategy.strategy.stint_plan import STRICT_MARGIN_S  # the race ends this long after T at least
 
@@ -170,7 +170,7 @@ def plan_most_laps(setup: RaceSetup) -> tuple[PlannedLaps, int]:
     if setup.spec.race.laps is not None:
         laps = plan_lap_count(setup, grid, decisions, n)
         if laps is None:
-            raise UserError(f"no plan finishes {n} laps within the energy, SOC floor and battery temperature limits")
+            raise NoPlanError(f"no plan finishes {n} laps within the energy, SOC floor and battery temperature limits")
         return laps, n
     tried_up = False
     while n >= setup.start.lap:
@@ -184,8 +184,7 @@ def plan_most_laps(setup: RaceSetup) -> tuple[PlannedLaps, int]:
             return laps, n
         tried_up = True
         n -= 1
-    raise UserError("no plan completes the race within the energy, SOC floor and battery temperature limits "
-                    "(raise the usable energy or the temperature limit, or widen the surrogate's domain)")
+    raise NoPlanError("no plan completes the race within the energy, SOC floor and battery temperature limits")
 
 
 def plan_with_soc_map(setup: RaceSetup) -> tuple[RaceSetup, PlannedLaps, int]:

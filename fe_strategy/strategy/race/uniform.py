@@ -72,7 +72,7 @@ def _runs(items: list[tuple[int, str, float | None]]) -> list[dict]:
         if deltas:
             lo, hi = min(deltas), max(deltas)
             energy = f"energy {lo:+.3f} kWh" if abs(hi - lo) < SAME_DELTA_KWH else \
-                f"energy {run['deltas'][0]:+.3f} to {run['deltas'][-1]:+.3f} kWh"
+                f"energy {deltas[0]:+.3f} to {deltas[-1]:+.3f} kWh"
         out.append({"lap": run["lap"], "laps": laps, "why": ", ".join(x for x in (run["key"], energy) if x)})
     return out
 

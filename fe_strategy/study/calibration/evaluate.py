@@ -22,7 +22,7 @@ import numpy as np
 from fe_strategy.ocp.conditions import LapConditions
 from fe_strategy.study.calibration.spec import LAP_QUANTITY_UNITS
 
-__all__ = ["PROBLEM_FACTORY", "CaseSolver", "PoolSolver", "SerialSolver", "SolveOutcome", "SolveTask",
+__all__ = ["PROBLEM_FACTORY", "CaseSolver", "PoolSolver", "SerialSolver", "SolveOutcome", "SolveTask", "outcome_of",
            "problem_factory"]
 
 #: The LapProblem factory of a calibration when none is given (None: the study runner's, else LapProblem).
@@ -89,7 +89,8 @@ def sector_time_s(solution, s_start_m: float, s_end_m: float) -> float:
     return float(np.interp(s_end_m, s, t) - np.interp(s_start_m, s, t))
 
 
-def _outcome(task: SolveTask, solution, warm: bool, wall_s: float) -> SolveOutcome:
+def outcome_of(task: SolveTask, solution, warm: bool, wall_s: float) -> SolveOutcome:
+    """The figures a calibration reads from one solved lap (NaN where the solve failed)."""
     stats = solution.stats
     out = SolveOutcome(task.case_id, stats.status, stats.message, warm=warm, solve_s=wall_s)
     if not stats.ok:
@@ -129,7 +130,7 @@ class CaseSolver:
                                 warm=start is not None, solve_s=time.perf_counter() - t0)
         if task.keep and solution.stats.ok:
             self.iterates[task.case_id] = solution
-        return _outcome(task, solution, start is not None, time.perf_counter() - t0)
+        return outcome_of(task, solution, start is not None, time.perf_counter() - t0)
 
 
 class SerialSolver:

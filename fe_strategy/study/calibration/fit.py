@@ -24,6 +24,7 @@ from fe_strategy.errors import OptionError
 from fe_strategy.study.calibration import stats
 from fe_strategy.study.calibration.evaluate import PoolSolver, SerialSolver, SolveOutcome, SolveTask
 from fe_strategy.study.calibration.evaluate import problem_factory as resolve_factory
+from fe_strategy.study.calibration.held_out import solve_held_out
 from fe_strategy.study.calibration.outputs import fitted_source, write_fitted_car, write_fitted_track
 from fe_strategy.study.calibration.record import EvaluationRow, check_record_file, write_record
 from fe_strategy.study.calibration.result import (
@@ -39,7 +40,6 @@ from fe_strategy.study.calibration.spec import (
     load_calibration,
     resolve_calibration,
 )
-from fe_strategy.study.warm_start import nearest_case
 
 __all__ = ["CalibrationReporter", "default_output", "run_calibration"]
 
@@ -174,7 +174,7 @@ class _Objective:
                 if name not in self.cases[obs.case_id].applies:
                     continue  # another car's case: this parameter does not act on it
                 if obs.quantity == "lap_time_s" and name in sens:
-                    jac[k, j] = sens[name] / obs.sd
+                    jac[k, j] = sens[name] * self.cases[obs.case_id].sensitivity_factor(name) / obs.sd
                 else:
                     fd_needed.setdefault(j, set()).add(obs.case_id)
         if fd_needed:
@@ -205,18 +205,8 @@ def _x_scale(cal: ResolvedCalibration) -> np.ndarray:
 
 
 def _worker_of(cal: ResolvedCalibration, workers: int) -> dict[str, int]:
-    """A process per fitted case, round robin; a held-out case goes where its nearest fitted case is (it
-    starts from that case's solution)."""
-    out = {c.case_id: i % workers for i, c in enumerate(cal.fitted_cases)}
-    for c in cal.held_out_cases:
-        start = _nearest_fitted(cal, c)
-        out[c.case_id] = out.get(start, 0) if start else 0
-    return out
-
-
-def _nearest_fitted(cal: ResolvedCalibration, case) -> str | None:
-    return nearest_case(case.resolved_fields, [(f.case_id, f.resolved_fields) for f in cal.fitted_cases
-                                               if f.car_key == case.car_key])
+    """A process per fitted case, round robin (the held-out cases are solved as a study, ``held_out``)."""
+    return {c.case_id: i % workers for i, c in enumerate(cal.fitted_cases)}
 
 
 def _residuals(cal: ResolvedCalibration, objective: _Objective, observations, outcomes) -> list[Residual]:
@@ -258,14 +248,18 @@ def _fitted_parameters(cal: ResolvedCalibration, x: np.ndarray, jac: np.ndarray,
 
 
 def _solve_held_out(cal: ResolvedCalibration, objective: _Objective, x: np.ndarray,
-                    fitted_outcomes: dict[str, SolveOutcome], reporter: CalibrationReporter) -> dict[str, SolveOutcome]:
+                    fitted_outcomes: dict[str, SolveOutcome], reporter: CalibrationReporter, record_path: Path,
+                    workers: int, factory: Callable[..., Any]) -> dict[str, SolveOutcome]:
+    """The held-out cases at the fit, solved as a study (``held_out``), recorded as one evaluation."""
     outcomes = dict(fitted_outcomes)
-    cases = cal.held_out_cases
-    if cases:
-        reporter.held_out_started(len(cases))
+    if cal.held_out_cases:
+        reporter.held_out_started(len(cal.held_out_cases))
         values = objective.values(x)
-        tasks = [objective.task(c.case_id, values, keep=True, start_from=_nearest_fitted(cal, c)) for c in cases]
-        outcomes.update(objective.run([("held_out", values, tasks)], stop_on_failure=False)[0])
+        got = solve_held_out(cal, values, record_path, workers=workers, factory=factory, sectors=objective.sectors)
+        outcomes.update(got)
+        objective.rows.append(EvaluationRow("held_out", values, got, float("nan"), time.perf_counter() - objective.t0,
+                                            objective.observation_values(outcomes)))
+        objective.record()
     return outcomes
 
 
@@ -327,7 +321,8 @@ def run_calibration(cal: ResolvedCalibration | str | Path, out: str | Path | Non
         x = np.asarray(fit.x, dtype=float)
         jac = objective.jacobian(x)
         fitted_outcomes = objective.point(x)
-        outcomes = _solve_held_out(cal, objective, x, fitted_outcomes, reporter)
+        solver.close()  # the held-out study runs its own processes
+        outcomes = _solve_held_out(cal, objective, x, fitted_outcomes, reporter, out, workers, factory)
     finally:
         solver.close()
         reporter.end()

@@ -289,6 +289,11 @@ class CalCase:
     held_out: bool                           # only held-out observations use it
     resolved_fields: dict[str, Any] = field(default_factory=dict)   # for the warm-start distance
 
+    def sensitivity_factor(self, name: str) -> float:
+        """d(the NLP parameter)/d(free parameter ``name``) in this case: its resistance factor for the
+        resistance scale (the NLP takes their product), else 1."""
+        return float(self.fields.get("resistance_factor", 1.0)) if name == "resistance_scale" else 1.0
+
     def conditions(self, values: dict[str, float]) -> LapConditions:
         """The case's conditions with these values of the free parameters."""
         return LapConditions(**self.fields, **{n: float(values[n]) for n in self.applies})
