@@ -282,7 +282,9 @@ class FakeLapProblem:
                 ch, w = synthetic_solution(self.track, self.car, self.mesh, changed, self.phases, power_scale)
                 laps.append((float(ch["t"][-1]), getattr(changed, name)))
             out[name] = (laps[0][0] - laps[1][0]) / (laps[0][1] - laps[1][1])
-        return {**out, "energy_cap_kwh": 0.0, "delta_t_cap_k": 0.0, "resistance_scale": 0.0, "cooling_scale": 0.0}
+        # The synthetic lap has no paddle: its bound never binds.
+        return {**out, "energy_cap_kwh": 0.0, "delta_t_cap_k": 0.0, "resistance_scale": 0.0, "cooling_scale": 0.0,
+                "paddle_torque_share": 0.0}
 
     def _make(self, conditions, ch, w, status, ipopt, message, warm_start, power_scale=None):
         n_nodes = len(ch["s"])

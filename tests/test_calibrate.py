@@ -626,3 +626,17 @@ def test_shipped_calibration_files_resolve(path):
     cal = resolve_calibration(load_calibration(path), path)
     assert cal.observations and cal.held_out
     assert {o.id for o in cal.observations}.isdisjoint(o.id for o in cal.held_out)
+
+
+def test_paddle_torque_share_is_a_free_parameter_written_into_the_car(write_cal):
+    """The paddle's share starts at the car's value and a fit writes it into the car's own field."""
+    from fe_strategy.model.parameters import fitted_car
+
+    body = free_table("paddle_torque_share", 0.2, 1.0, prior_sd=0.3)
+    body += observation("regen", "regen_kwh", 0.7, 0.03, power_mode="race", energy_cap_kwh=1.6)
+    cal = resolve_calibration(load_calibration(write_cal(body)), None)
+    assert [(p.name, p.start) for p in cal.parameters] == [("paddle_torque_share", 1.0)]
+    assert cal.cases[0].conditions({"paddle_torque_share": 0.4}).paddle_torque_share == 0.4
+    written = fitted_car(load_car("gen2"), {"paddle_torque_share": 0.4}, "C: test")
+    assert written.driveline.paddle_torque_share == 0.4
+    assert written.driveline.sources["paddle_torque_share"] == "C: test"

@@ -3,8 +3,9 @@
 test_circuit at 30 intervals, a lap under a binding energy cap and a binding temperature cap (so every
 parameter moves the lap time), the driveline efficiency at 0.97 (so a central difference exists).  The
 regeneration and battery-shape parameters (regen share, brake bias, entropic scale, low-SOC resistance
-factor) are checked the same way on a second lap, from SOC 20 % with the regen share at 0.8, where they act:
-the brake pedal is used under the energy cap, dU/dT is not zero and the low-SOC weight is 0.9.  The NLP is
+factor, the paddle's torque share) are checked the same way on a second lap, from SOC 20 % with the regen share
+at 0.8 and the paddle held to 0.6 of the motor's torque, where they act: the brake pedal is used under the
+energy cap, the paddle reaches its limit, dU/dT is not zero and the low-SOC weight is 0.9.  The NLP is
 built once for the module; every finite-difference lap is a warm re-solve with one parameter moved by
 +/- a fifth of its typical change, and nothing is rebuilt or compiled on the way.
 """
@@ -35,13 +36,13 @@ ABS_TOL_S = 0.002
 FD_STEP_OF_TYPICAL = 0.2
 BASE = dict(power_mode="race", energy_cap_kwh=0.5, delta_t_cap_k=0.45, driveline_efficiency=0.97)
 # The second lap: the regen share below its bound of 1 (a central difference), from below mid SOC.
-REGEN_BASE = dict(BASE, regen_share=0.8, soc0=0.2)
+REGEN_BASE = dict(BASE, regen_share=0.8, soc0=0.2, paddle_torque_share=0.6)
 # The parameters checked on the second lap.  Each must act there, or its check would pass on nothing: it moves
 # the lap by at least ACTING_MIN_S over a typical change (far above the warm re-solves' noise, which leaves
 # the other parameters within microseconds of their envelope values), and its envelope value agrees with the
 # central difference within REL_TOL without the 2 ms floor.  The brake bias acts weakly (about 0.7 ms per
 # 2 %): the regen paddle sets the rear braking apart from the pedal.
-ON_REGEN_LAP = ("regen_share", "brake_bias_front", "entropic_scale", "low_soc_resistance_factor")
+ON_REGEN_LAP = ("regen_share", "brake_bias_front", "entropic_scale", "low_soc_resistance_factor", "paddle_torque_share")
 ACTING_MIN_S = 2e-4
 
 
@@ -103,6 +104,7 @@ def test_regeneration_and_battery_shape_move_the_lap_the_physical_way(solved):
     reversible heat adds heat while propelling and a larger entropic scale costs time."""
     s = solved[-1].sensitivity
     assert s["regen_share"] < 0 and s["low_soc_resistance_factor"] > 0 and s["entropic_scale"] > 0
+    assert s["paddle_torque_share"] < 0   # a stronger paddle harvests more: a looser limit gains time
 
 
 def test_energy_cap_sensitivity_is_the_slope_of_the_fitted_energy_curve(solved):

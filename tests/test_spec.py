@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fe_strategy.errors import UserError
@@ -253,3 +254,25 @@ def test_name_defaults_to_the_file_stem(tmp_path):
 def test_parse_errors_are_user_errors():
     with pytest.raises(UserError, match="soc0"):
         parse_study({"name": "x", "track": "t", "car": "c", "cases": [{"id": "a", "soc0": -0.1}]})
+
+
+def test_paddle_torque_share_bounds_the_paddle_torque_per_solve():
+    """The paddle's share is a bound of the paddle-torque variable: -share x the rear motor's per-wheel limit,
+    the car's share (1) unless the case sets one; the same car, no rebuild."""
+    from fe_strategy.ocp import variables
+    from fe_strategy.ocp.problem import LapProblem
+
+    spec = parse_study({"name": "tp", "track": "test_circuit", "car": "gen2-fit",
+                        "cases": [{"id": "car"}, {"id": "half", "paddle_torque_share": 0.5}]})
+    study = resolve_study(spec)
+    by_id = {c.case_id: c for c in study.cases}
+    car = by_id["car"].car
+    assert by_id["car"].conditions.paddle_torque_share == car.driveline.paddle_torque_share == 1.0
+    limit_nm = 0.5 * car.driveline.gear_ratio_rear * car.driveline.motor_rear_max_torque_nm
+    problem = LapProblem(study.track, car, study.mesh, [])
+    for cid, share in (("car", 1.0), ("half", 0.5)):
+        lower, upper = variables.node_bounds(("torque_regen",), problem.bound_context(by_id[cid].conditions), 4)
+        assert np.all(lower == -share * limit_nm) and np.all(upper == 0.0)
+    with pytest.raises(UserError, match="paddle_torque_share"):
+        resolve_study(parse_study({"name": "tp", "track": "test_circuit", "car": "gen2",
+                                   "cases": [{"id": "bad", "paddle_torque_share": 1.5}]}))

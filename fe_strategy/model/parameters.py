@@ -73,30 +73,34 @@ NAMES: tuple[str, ...] = tuple(BY_NAME)
 
 #: The battery's scales, which the model takes as arguments rather than from the car; their car fields.
 BATTERY_SCALE_FIELDS = {"resistance_scale": "battery.resistance_scale", "cooling_scale": "cooling.cooling_scale"}
+#: Car values that are bounds of the NLP's variables (set per solve, never in the model's expressions).
+BOUND_FIELDS = {"paddle_torque_share": "driveline.paddle_torque_share"}
+#: Every car value a case condition may replace besides the model parameters, and its car field.
+CAR_VALUE_FIELDS = {**BATTERY_SCALE_FIELDS, **BOUND_FIELDS}
 
 
 def base_values(car: Car) -> dict[str, float]:
     """The car's value of every correlation parameter (and of the two battery scales)."""
     out = {p.name: float(p.base(car)) for p in MODEL_PARAMETERS}
-    return {**out, **{name: car.value(field) for name, field in BATTERY_SCALE_FIELDS.items()}}
+    return {**out, **{name: car.value(field) for name, field in CAR_VALUE_FIELDS.items()}}
 
 
 def car_fields(car: Car, name: str) -> tuple[str, ...]:
     """The car fields ("section.field") that parameter ``name`` (a model parameter or a battery scale) writes."""
-    if name in BATTERY_SCALE_FIELDS:
-        return (BATTERY_SCALE_FIELDS[name],)
+    if name in CAR_VALUE_FIELDS:
+        return (CAR_VALUE_FIELDS[name],)
     return tuple(BY_NAME[name].fields(car, 1.0))
 
 
 def _field_updates(car: Car, values: dict) -> dict[str, object]:
     updates: dict[str, object] = {}
     for name, value in values.items():
-        if name in BATTERY_SCALE_FIELDS:
-            updates[BATTERY_SCALE_FIELDS[name]] = value
+        if name in CAR_VALUE_FIELDS:
+            updates[CAR_VALUE_FIELDS[name]] = value
         elif name in BY_NAME:
             updates.update(BY_NAME[name].fields(car, value))
         else:
-            raise KeyError(f"{name!r} is not a model parameter; known: {', '.join((*NAMES, *BATTERY_SCALE_FIELDS))}")
+            raise KeyError(f"{name!r} is not a model parameter; known: {', '.join((*NAMES, *CAR_VALUE_FIELDS))}")
     return updates
 
 

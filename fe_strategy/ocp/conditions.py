@@ -145,6 +145,11 @@ class LapConditions:
         None, unit="-", doc="f: R(SOC) times 1 + (f - 1) w(SOC), w 1 up to SOC 10 % and 0 from SOC 50 % (eq. 45-46; "
         "default: the car's)", allowed="a number in [0.5, 3] or \"none\" (the car's)", low=0.5, high=3.0,
         none_word=True, distance_scale=0.5, grid_prefix="rlow", model_parameter=True)
+    paddle_torque_share: float | None = _condition(
+        None, unit="-", doc="largest regen-paddle torque (T_regen_p, eq. 30-31) as a share of the rear motor's torque "
+        "limit: a bound of the paddle torque, set per solve (default: the car's, 1)", allowed="a number in (0, 1] or "
+        "\"none\" (the car's)", low=0.0, low_open=True, high=1.0, none_word=True, distance_scale=0.2,
+        grid_prefix="tp", model_parameter=True)
     lap_time_max_s: float | None = _condition(
         None, unit="s", doc="lap time the solution must not exceed, s", allowed="a number in (0, 3600] s or "
         "\"none\"", low=0.0, low_open=True, high=3600.0, none_word=True, distance_scale=5.0, grid_prefix="tmax",

@@ -51,6 +51,7 @@ SENSITIVITIES: tuple[Sensitivity, ...] = (
     Sensitivity("brake_bias_front", "-", 0.02, "2 % of front brake bias"),
     Sensitivity("entropic_scale", "-", 0.1, "10 % of dU/dT"),
     Sensitivity("low_soc_resistance_factor", "-", 0.1, "10 % of R at low SOC"),
+    Sensitivity("paddle_torque_share", "-", 0.1, "0.1 of the paddle's torque share"),
 )
 BY_NAME: dict[str, Sensitivity] = {s.name: s for s in SENSITIVITIES}
 SENSITIVITY_UNITS: dict[str, str] = {s.name: s.sensitivity_unit for s in SENSITIVITIES}
@@ -71,6 +72,7 @@ def lap_time_sensitivities(tr, cond: LapConditions, xopt: np.ndarray, lam_x: np.
         out[name] = -TIME_SCALE_S * float(lam_state[tr.state_row[var.name], -1]) * bound_moves
     out["width_offset_m"] = _width_sensitivity(tr, cond, lam_state)
     out["power_limit_kw"] = _power_limit_sensitivity(tr, cond, lam_g)
+    out["paddle_torque_share"] = _paddle_sensitivity(tr, lam_state)
     return {name: out[name] for name in SENSITIVITY_UNITS}
 
 
@@ -91,6 +93,15 @@ def _width_sensitivity(tr, cond: LapConditions, lam_state: np.ndarray) -> float:
     moved = np.where(lam_n > 0, at_edge_hi, at_edge_lo)   # which bound a multiplier belongs to, by its sign
     scale = tr.node_functions.x_scale[tr.state_row["n"]]
     return -TIME_SCALE_S * float(np.sum(np.abs(lam_n) * moved)) / scale
+
+
+def _paddle_sensitivity(tr, lam_state: np.ndarray) -> float:
+    """The paddle's share sets the lower bound of the paddle torque at every node, -share x the motor's limit:
+    d(lap time)/d(share) = sum of that bound's multipliers (negative where it is active) x limit / scale."""
+    lam = lam_state[tr.state_row["torque_regen"]]
+    limit_nm = variables.motor_torque_scale_nm(tr.problem.car)
+    scale = tr.node_functions.x_scale[tr.state_row["torque_regen"]]
+    return TIME_SCALE_S * float(np.sum(np.minimum(lam, 0.0))) * limit_nm / scale
 
 
 def _power_limit_sensitivity(tr, cond: LapConditions, lam_g: np.ndarray) -> float:

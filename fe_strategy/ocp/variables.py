@@ -161,8 +161,10 @@ VARIABLES: tuple[Variable, ...] = (
     Variable("steer", "state", "rad", _const(0.1), _sym(MAX_STEER_RAD), "road-wheel steer angle", periodic=True),
     Variable("torque_drive", "state", "N m", motor_torque_scale_nm, lambda ctx: (0.0, ctx.motor_torque_nm),
              "drive torque per rear wheel, >= 0 (eq. 32)", periodic=True),
-    Variable("torque_regen", "state", "N m", motor_torque_scale_nm, lambda ctx: (-ctx.motor_torque_nm, 0.0),
-             "regen-paddle torque per rear wheel, <= 0 (eq. 33)", periodic=True),
+    Variable("torque_regen", "state", "N m", motor_torque_scale_nm,
+             lambda ctx: (-ctx.conditions.paddle_torque_share * ctx.motor_torque_nm, 0.0),
+             "regen-paddle torque per rear wheel, <= 0 (eq. 33), down to the paddle's share of the motor's limit",
+             periodic=True),
     Variable("torque_brake", "state", "N m", motor_torque_scale_nm, lambda ctx: (-MAX_BRAKE_PEDAL_NM, 0.0),
              "brake-pedal torque, <= 0 (eq. 33)", periodic=True),
     # Controls: rates of the driver inputs with respect to distance, one value per collocation point.

@@ -158,6 +158,8 @@ class Driveline(_Section):
     motor_rear_max_torque_nm: float = _p("N m", "rear motor shaft torque limit", gt=0)
     motor_rear_max_speed_rpm: float = _p("rpm", "rear motor speed limit", gt=0)
     regen_rear_max_kw: float = _p("kW", "rear regenerative power limit", ge=0)
+    paddle_torque_share: float = _p("-", "largest regen-paddle torque (T_regen_p, eq. 30-31) as a share of the rear "
+                                    "motor's torque limit (1: the motor's limit)", gt=0, le=1, default=1.0)
     front_motor: float = _p("-", "1 if a front-axle MGU regenerates (Gen3), 0 if not (Gen2)", ge=0, le=1)
     gear_ratio_front: float = _p("-", "front motor to wheel reduction", gt=0)
     motor_front_max_torque_nm: float = _p("N m", "front motor shaft torque limit", ge=0)

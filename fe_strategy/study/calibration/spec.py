@@ -54,7 +54,7 @@ __all__ = [
 #: The parameters a calibration may fit (each a case condition of ``LapConditions``).
 FREE_PARAMETERS = ("mass_kg", "mu_scale", "lift_area_m2", "drag_area_m2", "width_offset_m", "rolling_resistance",
                    "driveline_efficiency", "resistance_scale", "cooling_scale", "regen_share", "brake_bias_front",
-                   "entropic_scale", "low_soc_resistance_factor")
+                   "entropic_scale", "low_soc_resistance_factor", "paddle_torque_share")
 #: A property of the track: it applies to every observation, whatever its car.  The others describe the
 #: calibration's car and apply to the observations of that car only (another car keeps its own values).
 TRACK_PARAMETERS = ("width_offset_m",)
