@@ -77,20 +77,15 @@ def test_gen2_holds_the_paper_values():
 
 def test_gen3_paper_differs_from_gen2_fit_only_where_sec_4_4_says():
     """'the vehicle specs of Gen 3 remain the same as Gen 2 except a front differential and 300 kW race
-    power'; k_r = 0.65 (fitted by paper_gen3.toml); the front MGU regenerates (sec. 1); 51 kWh (Table 1).
-    Its grip and aero are its own fit (paper_gen3.toml); the rest is the fitted Gen2's, battery included."""
+    power'; k_r = 0.65; the front MGU regenerates (sec. 1); 51 kWh (Table 1).  Everything else, aero, tyres,
+    brake bias, battery and cooling included, is the fitted Gen2's (tools/carry_over.py)."""
     gen2, gen3p = load_car("gen2-fit").parameters(), load_car("gen3-paper").parameters()
     differ = {k for k in gen2 if gen2[k]["value"] != gen3p[k]["value"]}
-    sec_4_4 = {"driveline.regen_share", "driveline.diff_damping_front_nms", "driveline.front_motor",
-               "driveline.motor_front_max_torque_nm", "driveline.regen_front_max_kw", "power.race_kw",
-               "power.attack_kw", "power.qualifying_kw", "battery.usable_energy_kwh"}
-    own_fit = {k for k in differ - sec_4_4 if "fitted by paper_gen3.toml" in gen3p[k]["source"]}
-    assert own_fit <= {"aero.drag_coefficient", "aero.lift_coefficient",
-                       *(f"{t}.{m}" for t in ("tyre_front", "tyre_rear")
-                         for m in ("mu_x_max1", "mu_x_max2", "mu_y_max1", "mu_y_max2"))}
-    assert differ <= sec_4_4 | own_fit
+    assert differ <= {"driveline.regen_share", "driveline.diff_damping_front_nms", "driveline.front_motor",
+                      "driveline.motor_front_max_torque_nm", "driveline.regen_front_max_kw", "power.race_kw",
+                      "power.attack_kw", "power.qualifying_kw", "battery.usable_energy_kwh"}
     assert {"driveline.diff_damping_front_nms", "driveline.front_motor", "power.race_kw"} <= differ
-    assert gen3p["power.race_kw"]["value"] == 300.0
+    assert gen3p["power.race_kw"]["value"] == 300.0 and gen3p["driveline.regen_share"]["value"] == 0.65
     assert gen3p["driveline.regen_rear_max_kw"]["value"] == gen2["driveline.regen_rear_max_kw"]["value"] == 250.0
 
 

@@ -44,7 +44,7 @@ class ConditionInfo:
     reached_by: str | None = None         # caps: the lap figure that reaches it (energy_kwh, delta_t_k)
     choices: tuple[str, ...] = ()
     limit: bool = False                   # a limit: "none" is its loosest value and a lower value is tighter
-    model_parameter: bool = False         # a car value the model reads (fe_strategy.model.parameters)
+    model_parameter: bool = False         # a car value, the car's unless set (fe_strategy.model.parameters)
 
     def in_range(self, value: float) -> bool:
         """Whether a number lies within [low, high] (or (low, high]); NaN never does."""
