@@ -2,7 +2,7 @@
 
 A ``CaseSolver`` holds the LapProblems (one per car of the calibration; track and mesh are shared) and, per
 case, the solution of its latest iterate.  Each solve of a case starts from that solution (its first solve
-from the solution of another case named by the task, or cold); a solve at a perturbed point (a finite
+is cold); a solve at a perturbed point (a finite
 difference) starts from it too but does not replace it.  ``SerialSolver`` runs the tasks in this process;
 ``PoolSolver`` runs them in N spawned processes, each with its own CaseSolver that keeps its problems and
 iterates across calls: a case always goes to the same process.
@@ -52,7 +52,6 @@ class SolveTask:
     conditions: LapConditions
     sectors: tuple[tuple[float, float], ...] = ()
     keep: bool = True                 # the case's new iterate (later solves start from it); False: a perturbation
-    start_from: str | None = None     # a case whose iterate starts this case's first solve (None: cold)
 
 
 @dataclass
@@ -120,8 +119,6 @@ class CaseSolver:
 
     def solve(self, task: SolveTask) -> SolveOutcome:
         start = self.iterates.get(task.case_id)
-        if start is None and task.start_from is not None:
-            start = self.iterates.get(task.start_from)
         t0 = time.perf_counter()
         try:
             solution = self.problem(task.car_key).solve(task.conditions, warm_start=start)

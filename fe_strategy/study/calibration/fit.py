@@ -101,10 +101,9 @@ class _Objective:
     def values(self, x: np.ndarray) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.names, x, strict=True)}
 
-    def task(self, case_id: str, values: dict[str, float], keep: bool, start_from: str | None = None) -> SolveTask:
+    def task(self, case_id: str, values: dict[str, float], keep: bool) -> SolveTask:
         case = self.cases[case_id]
-        return SolveTask(case_id, case.car_key, case.conditions(values), tuple(self.sectors[case_id]), keep,
-                         start_from)
+        return SolveTask(case_id, case.car_key, case.conditions(values), tuple(self.sectors[case_id]), keep)
 
     def run(self, batches: list[tuple[str, dict[str, float], list[SolveTask]]],
             stop_on_failure: bool = True) -> list[dict[str, SolveOutcome]]:

@@ -9,7 +9,6 @@ calibration record (``<record>-held_out.h5``) and is written afresh at every fit
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,7 @@ def held_out_path(record_path: Path) -> Path:
     return record_path.with_name(f"{record_path.stem}-held_out.h5")
 
 
-def _case(cal: ResolvedCalibration, case: CalCase, values: dict[str, float]) -> dict[str, Any]:
+def _case(case: CalCase, values: dict[str, float]) -> dict[str, Any]:
     fields = {k: v for k, v in case.fields.items() if v is not None}
     fields.update({n: float(values[n]) for n in case.applies})
     if case.car_key:
@@ -42,7 +41,7 @@ def held_out_study(cal: ResolvedCalibration, values: dict[str, float]):
             "description": f"the held-out cases of calibration {cal.name}, at the fitted values",
             "track": cal.track_ref, "car": cal.car_ref,
             "mesh": cal.spec.mesh.model_dump(exclude_none=True),
-            "cases": [_case(cal, c, values) for c in cal.held_out_cases]}
+            "cases": [_case(c, values) for c in cal.held_out_cases]}
     where = cal.path if cal.path is not None else Path(f"{cal.name}.toml")
     return resolve_study(parse_study(data, where), None)
 
@@ -52,16 +51,14 @@ def solve_held_out(cal: ResolvedCalibration, values: dict[str, float], record_pa
                    ) -> dict[str, SolveOutcome]:
     """Solve the held-out cases as a study; each case's outcome (its figures, or its failure) by case id."""
     out = held_out_path(record_path)
-    t0 = time.perf_counter()
     run = run_study(held_out_study(cal, values), out, force=True, workers=workers, problem_factory=factory)
-    wall_s = time.perf_counter() - t0
     outcomes: dict[str, SolveOutcome] = {}
     for summary in run.summaries:
         case = next(c for c in cal.held_out_cases if c.case_id == summary.case_id)
         task = SolveTask(case.case_id, case.car_key, case.conditions(values), tuple(sectors[case.case_id]))
         if summary.ok and summary.has_trajectory:
             outcomes[case.case_id] = outcome_of(task, results.load_solution(out, case.case_id),
-                                                warm=bool(summary.warm_start_from), wall_s=wall_s)
+                                                warm=bool(summary.warm_start_from), wall_s=summary.solve_time_s)
         else:
             outcomes[case.case_id] = SolveOutcome(case.case_id, summary.status if not summary.ok else "failed",
                                                   summary.message or "no trajectory stored", warm=False)

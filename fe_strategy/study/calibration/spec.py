@@ -29,7 +29,7 @@ file and the field (``SpecError``), before anything is solved.  The format is in
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -287,7 +287,6 @@ class CalCase:
     fields: dict[str, Any]                   # the given case fields, without the car and the free parameters
     applies: tuple[str, ...]                 # the free parameters that act on this case
     held_out: bool                           # only held-out observations use it
-    resolved_fields: dict[str, Any] = field(default_factory=dict)   # for the warm-start distance
 
     def sensitivity_factor(self, name: str) -> float:
         """d(the NLP parameter)/d(free parameter ``name``) in this case: its resistance factor for the
@@ -418,8 +417,7 @@ def resolve_calibration(spec: CalibrationSpec, path: str | Path | None = None) -
             if table == "observations":
                 fitted_keys.setdefault(what, f"observations[{i}] (id {obs.id!r})")
             if key not in cases:  # the observations come first: a held-out one may share a fitted case's lap
-                cases[key] = CalCase(obs.id, car_key, given, applies, held_out=(table == "held_out"),
-                                     resolved_fields={**resolved.case_fields()})
+                cases[key] = CalCase(obs.id, car_key, given, applies, held_out=(table == "held_out"))
             observations[table].append(Observation(
                 obs.id, obs.quantity, float(obs.value), float(obs.sd), cases[key].case_id, table == "held_out",
                 obs.source, tuple(obs.sector) if obs.sector else None))
