@@ -233,7 +233,7 @@ def test_entropic_scale_multiplies_du_dt(gen2):
 @pytest.mark.parametrize("name", ["gen2", "gen3-paper"])
 def test_calibrated_cooling_is_about_280_w_per_k_at_race_speed(name):
     """gen2: set by hand on fig. 14 to 280 W/K at 36 m/s.  gen3-paper: the fitted Gen2's at every speed (sec.
-    4.4 assumes the same battery and cooling; paper_energy_heat.toml fitted gen2-fit's)."""
+    4.4 assumes the same battery and cooling; paper_energy_heat_paddle.toml fitted gen2-fit's)."""
     car = load_car(name)
     if name == "gen2":
         assert float(battery.cooling_coefficient_wk(car, 36.0)) == pytest.approx(280.0, rel=0.03)

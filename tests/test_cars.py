@@ -90,8 +90,8 @@ def test_gen3_paper_differs_from_gen2_fit_only_where_sec_4_4_says():
 
 
 @pytest.mark.parametrize("name, sign, fitted_by", [("gen2", -1.0, None), ("gen3", -1.0, None),
-                                                   ("gen2-fit", 1.0, "paper_energy_heat.toml"),
-                                                   ("gen3-paper", 1.0, "paper_energy_heat.toml")])
+                                                   ("gen2-fit", 1.0, "paper_energy_heat_paddle.toml"),
+                                                   ("gen3-paper", 1.0, "paper_energy_heat_paddle.toml")])
 def test_reversible_heat_sign_of_each_shipped_car(name, sign, fitted_by):
     """The fitted cars use the sign of the paper's results (+1) and say which fit set their battery with it;
     gen2 and gen3 keep eq. 46 as printed, the sign their hand-set cooling was chosen with."""

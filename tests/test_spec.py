@@ -258,7 +258,7 @@ def test_parse_errors_are_user_errors():
 
 def test_paddle_torque_share_bounds_the_paddle_torque_per_solve():
     """The paddle's share is a bound of the paddle-torque variable: -share x the rear motor's per-wheel limit,
-    the car's share (1) unless the case sets one; the same car, no rebuild."""
+    the car's share unless the case sets one; the same car, no rebuild."""
     from fe_strategy.ocp import variables
     from fe_strategy.ocp.problem import LapProblem
 
@@ -267,10 +267,11 @@ def test_paddle_torque_share_bounds_the_paddle_torque_per_solve():
     study = resolve_study(spec)
     by_id = {c.case_id: c for c in study.cases}
     car = by_id["car"].car
-    assert by_id["car"].conditions.paddle_torque_share == car.driveline.paddle_torque_share == 1.0
+    car_share = car.driveline.paddle_torque_share
+    assert by_id["car"].conditions.paddle_torque_share == car_share != 0.5
     limit_nm = 0.5 * car.driveline.gear_ratio_rear * car.driveline.motor_rear_max_torque_nm
     problem = LapProblem(study.track, car, study.mesh, [])
-    for cid, share in (("car", 1.0), ("half", 0.5)):
+    for cid, share in (("car", car_share), ("half", 0.5)):
         lower, upper = variables.node_bounds(("torque_regen",), problem.bound_context(by_id[cid].conditions), 4)
         assert np.all(lower == -share * limit_nm) and np.all(upper == 0.0)
     with pytest.raises(UserError, match="paddle_torque_share"):

@@ -19,7 +19,7 @@ THREAD_VARIABLES = {"OMP_NUM_THREADS": "1"}
 
 def _register():
     # Imported after the thread variables are set: numpy and casadi read them when they load.
-    from fe_strategy.cli import batch, calibrate, car, race, raceplan, solve, surrogate, sweep, track  # noqa: F401
+    from fe_strategy.cli import batch, calibrate, car, compare, race, raceplan, solve, surrogate, sweep, track  # noqa: F401
     from fe_strategy.cli.app import app
 
     return app

@@ -179,6 +179,8 @@ def _build(sidecar: Sidecar | None, data: Path | None, width_m: float | None) ->
         source = f"{data.name} (no sidecar: source and licence not recorded); {width_note}"
     info = {"noise_sigma_m": curve.sigma_m, "smoothing_lambda_m3": curve.lam, "pseudo_points": curve.n_pseudo,
             "closing_gap_m": closed_gap, "kind": trace.kind}
+    if "geo_origin_deg" in trace.meta:  # where x = y = 0 lies: a logged lap's lat/lon land in this frame
+        info["geo_origin_deg"] = trace.meta["geo_origin_deg"]
     return Track(name=name, title=title, source=source, length_m=length, x=x, y=y, psi=psi, raw_xy=xy,
                  raw_w_left_m=wl, raw_w_right_m=wr, n_points=len(xy), fit_info=info, origin=str(data))
 

@@ -298,12 +298,29 @@ def _project(path: Path, lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray
         raise UserError(f"{path}: a latitude or longitude is not a finite number")
     if np.any(np.abs(lat_deg) > 90) or np.any(np.abs(lon_deg) > 180):
         raise UserError(f"{path}: latitude outside [-90, 90] or longitude outside [-180, 180] degrees")
-    lat0, lon0 = math.radians(lat_deg[0]), math.radians(lon_deg[0])
-    dlon = np.radians(lon_deg) - lon0
+    return lat_lon_to_xy(lat_deg, lon_deg, (float(lat_deg[0]), float(lon_deg[0])))
+
+
+def lat_lon_to_xy(lat_deg, lon_deg, origin_deg: tuple[float, float]) -> np.ndarray:
+    """Equirectangular projection about ``origin_deg`` (lat, lon): x east, y north, m, one row per point.
+
+    A GPS circuit's ``Track.fit_info["geo_origin_deg"]`` is its origin: a logged lap's latitudes and
+    longitudes projected about it land in the circuit's own x/y frame."""
+    lat0, lon0 = math.radians(origin_deg[0]), math.radians(origin_deg[1])
+    dlon = np.radians(np.asarray(lon_deg, dtype=float)) - lon0
     dlon = (dlon + np.pi) % (2 * np.pi) - np.pi  # a circuit on the antimeridian stays in one piece
     x = EARTH_RADIUS_M * dlon * math.cos(lat0)
-    y = EARTH_RADIUS_M * (np.radians(lat_deg) - lat0)
+    y = EARTH_RADIUS_M * (np.radians(np.asarray(lat_deg, dtype=float)) - lat0)
     return np.column_stack([x, y])
+
+
+def xy_to_lat_lon(xy, origin_deg: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of ``lat_lon_to_xy``: (lat, lon) in degrees of points (x east, y north, m)."""
+    xy = np.atleast_2d(np.asarray(xy, dtype=float))
+    lat0, lon0 = math.radians(origin_deg[0]), math.radians(origin_deg[1])
+    lat = lat0 + xy[:, 1] / EARTH_RADIUS_M
+    lon = lon0 + xy[:, 0] / (EARTH_RADIUS_M * math.cos(lat0))
+    return np.degrees(lat), np.degrees(lon)
 
 
 def _read_zaggyai(path: Path, doc: dict) -> RawTrace:
@@ -330,7 +347,8 @@ def _read_zaggyai(path: Path, doc: dict) -> RawTrace:
         start = np.array([latlon(doc["start_finish"], "start_finish")])
     allpts = ll if start is None else np.vstack([ll, start])
     xy = _project(path, allpts[:, 0], allpts[:, 1])
-    trace = RawTrace(path=path, xy=xy[: len(ll)], kind="gps", meta={"name": doc.get("name")})
+    trace = RawTrace(path=path, xy=xy[: len(ll)], kind="gps",
+                     meta={"name": doc.get("name"), "geo_origin_deg": (float(allpts[0, 0]), float(allpts[0, 1]))})
     if start is not None:
         trace.start_xy = xy[-1]
     return trace
@@ -358,7 +376,8 @@ def _read_geojson(path: Path, doc: dict) -> RawTrace:
         raise UserError(f"{where(path, 'coordinates')}: must be a list of [lon, lat] number pairs") from None
     if arr.ndim != 2 or len(arr) == 0:
         raise UserError(f"{where(path, 'coordinates')}: empty LineString")
-    return RawTrace(path=path, xy=_project(path, arr[:, 1], arr[:, 0]), kind="gps")
+    return RawTrace(path=path, xy=_project(path, arr[:, 1], arr[:, 0]), kind="gps",
+                    meta={"geo_origin_deg": (float(arr[0, 1]), float(arr[0, 0]))})
 
 
 def _path_from(target_dir: Path, file: Path) -> str:
