@@ -110,9 +110,11 @@ def test_the_committed_studies_resolve_in_section_order():
     assert sorted(c.conditions.resistance_factor for c in tab6.cases) == [0.5, 1.0, 1.2]
     assert {c.conditions.resistance_scale for c in tab6.cases} == {tab6.cases[0].car.battery.resistance_scale}
     # Where the paper gives no condition, the study says it assumed one.
-    for name in ("sec4.3.3_resistance", "sec4.4_gen2_gen3"):
+    # Table 6's ambient is the battery's start (inferred from its heat balance), Table 7's the usual 25 degC.
+    for name, ambient in (("sec4.3.3_resistance", "43 degC assumed"), ("sec4.4_gen2_gen3", "25 degC assumed")):
         assert "assumed" in loaded[name].spec.description
-        assert "25 degC assumed" in (PAPER_DIR / f"{name}.toml").read_text()
+        assert ambient in (PAPER_DIR / f"{name}.toml").read_text()
+    assert {c.conditions.t_ambient_c for c in tab6.cases} == {43.0}
 
 
 def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_path, scaled, monkeypatch):
