@@ -503,23 +503,8 @@ def project_along_lap(track, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cx, cy = track.xy(cand)
         s_prev = float(cand[int(np.argmin((cx - xy[i, 0]) ** 2 + (cy - xy[i, 1]) ** 2))])
         out[i] = s_prev
-    # Newton on the foot-point condition (as Track.project), from the nearest candidate.
-    s = out.copy()
-    for _ in range(20):
-        x, y = track.xy(s)
-        psi, c = track.heading(s), track.curvature(s)
-        rx, ry = x - xy[:, 0], y - xy[:, 1]
-        tx, ty = np.cos(psi), np.sin(psi)
-        f = rx * tx + ry * ty
-        fp = 1.0 + c * (-rx * ty + ry * tx)
-        step = np.clip(f / np.where(fp > 0.1, fp, 1.0), -GPS_SEARCH_STEP_M, GPS_SEARCH_STEP_M)
-        s = s - step
-        if np.max(np.abs(step)) < 1e-9:
-            break
-    x, y = track.xy(s)
-    psi = track.heading(s)
-    n = -(xy[:, 0] - x) * np.sin(psi) + (xy[:, 1] - y) * np.cos(psi)
-    return s, n
+    # Newton on the foot-point condition from the nearest candidate, in steps no longer than the search's.
+    return track.foot_points(xy, out, max_step_m=GPS_SEARCH_STEP_M, tol_m=1e-9)
 
 
 def strictly_increasing(values: np.ndarray) -> np.ndarray:

@@ -176,7 +176,15 @@ class Track:
         pts = np.atleast_2d(np.asarray(pts, dtype=float))
         gx, gy = self.xy(self._s_grid)
         _, idx = cKDTree(np.column_stack([gx, gy])).query(pts)
-        s = self._s_grid[idx].copy()
+        s, n = self.foot_points(pts, self._s_grid[idx])
+        return self._wrap(s), n
+
+    def foot_points(self, pts: np.ndarray, s_start: np.ndarray, max_step_m: float = 1.0,
+                    tol_m: float = 1e-11) -> tuple[np.ndarray, np.ndarray]:
+        """Newton on the foot-point condition (r(s) - p).T(s) = 0 from s_start, each step at most max_step_m so
+        it stays on the branch it starts on: (s, not wrapped into [0, L); lateral offset n > 0 to the left), m."""
+        pts = np.atleast_2d(np.asarray(pts, dtype=float))
+        s = np.asarray(s_start, dtype=float).copy()
         for _ in range(20):
             x, y = self.xy(s)
             psi, c = self.heading(s), self.curvature(s)
@@ -184,15 +192,13 @@ class Track:
             tx, ty = np.cos(psi), np.sin(psi)
             f = rx * tx + ry * ty
             fp = 1.0 + c * (-rx * ty + ry * tx)  # d/ds of (r - p).T = 1 + C (r - p).N
-            step = np.clip(f / np.where(fp > 0.1, fp, 1.0), -1.0, 1.0)
+            step = np.clip(f / np.where(fp > 0.1, fp, 1.0), -max_step_m, max_step_m)
             s = s - step
-            if np.max(np.abs(step)) < 1e-11:
+            if np.max(np.abs(step)) < tol_m:
                 break
-        s = self._wrap(s)
         x, y = self.xy(s)
         psi = self.heading(s)
-        n = -(pts[:, 0] - x) * np.sin(psi) + (pts[:, 1] - y) * np.cos(psi)
-        return s, n
+        return s, -(pts[:, 0] - x) * np.sin(psi) + (pts[:, 1] - y) * np.cos(psi)
 
     # ------------------------------------------------------------------ derived quantities
 
