@@ -297,11 +297,9 @@ def test_the_study_layer_batch_only_solves(tmp_path, scaled):
 
 @pytest.mark.slow
 def test_real_solver_one_case_per_section(paper_copy, tmp_path):
-    """The real OCP on one case of every section's study (test_circuit, 40 intervals): each solves, the batch
-    writes a report with every section.  (Marrakesh at this mesh is slower; the point is that the studies
-    and the batch keep working with the real solver.)"""
-    for path in paper_copy.glob("*.toml"):
-        path.write_text(path.read_text().replace('track = "marrakesh"', 'track = "test_circuit"'))
+    """The real OCP on one case of every section's study (the studies' own marrakesh-fit, 40 intervals): each
+    solves, the batch writes a report with every section: the studies and the batch keep working with the real
+    solver (docs/testing.md: why not test_circuit)."""
     only = {"sec4.1_references": ["ref1"], "sec4.2_energy_sweep": ["e1"], "sec4.3.1_soc_cases": ["soc0.1_tb35"],
             "sec4.3.2_thermal_caps": ["dt0.48"], "sec4.3.3_resistance": ["r1.2"],
             "sec4.4_gen2_gen3": ["table7_gen3"]}

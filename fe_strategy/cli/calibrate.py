@@ -34,8 +34,12 @@ class _RichCalibrationReporter:
 
     def begin(self, cal, out, workers) -> None:
         free = ", ".join(f"{p.name} in [{p.low:g}, {p.high:g}] from {p.start:g}" for p in cal.parameters)
-        self.console.print(escape(f"calibration {cal.name}: {len(cal.observations)} observations "
-                                  f"({len(cal.fitted_cases)} laps) and {len(cal.held_out)} held out on "
+        n_traces = sum(not t.held_out for t in cal.traces)
+        n_obs = len([o for o in cal.observations if o.trace is None]) + n_traces
+        points = f" ({len(cal.observations)} residuals)" if n_traces else ""
+        n_held = len([o for o in cal.held_out if o.trace is None]) + sum(t.held_out for t in cal.traces)
+        self.console.print(escape(f"calibration {cal.name}: {n_obs} observations{points} "
+                                  f"({len(cal.fitted_cases)} laps) and {n_held} held out on "
                                   f"{cal.track.name}, mesh {cal.mesh.intervals} x {cal.mesh.degree}, {workers} "
                                   f"worker(s); free: {free}; record {out}"))
 
@@ -77,8 +81,17 @@ def _residual_table(residuals, title: str) -> Table:
     table = Table(title=title, title_justify="left")
     for col in ("observation", "quantity", "model", "observed", "sd", "residual [sd]", "residual [%]"):
         table.add_column(col, justify="left" if col in ("observation", "quantity") else "right", overflow="fold")
-    for r in residuals:
-        if r.ok:
+    from fe_strategy.study.calibration.result import TraceSummary, grouped
+
+    for r in grouped(residuals):
+        if isinstance(r, TraceSummary):   # a speed trace: one row, its points' RMS (each point is in the report)
+            if r.ok:
+                table.add_row(escape(r.id), escape(f"speed_trace ({len(r.points)} points)"), f"RMS {r.rms():.3g} m/s",
+                              "the log", f"{r.sd:g}", f"RMS {r.rms_sd():.2f}", "-")
+            else:
+                table.add_row(escape(r.id), "speed_trace", f"[red]{escape(r.status)}[/red]", "the log", f"{r.sd:g}",
+                              "-", "-")
+        elif r.ok:
             table.add_row(escape(r.id), escape(r.quantity), f"{r.model:.5g}", f"{r.observed:.5g}", f"{r.sd:g}",
                           f"{r.residual_sd:+.2f}", f"{r.residual_pct:+.2f}")
         else:
@@ -126,6 +139,8 @@ def calibrate(
     for note in result.notes:
         print(f"note: {note}", file=sys.stderr)
     if result.failed_held_out:
-        for r in result.failed_held_out:
+        from fe_strategy.study.calibration.result import grouped
+
+        for r in grouped(result.failed_held_out):   # a speed trace once, not once per point
             print(f"held-out case {r.case_id} ({r.id}) {r.status}: {r.message}", file=sys.stderr)
         raise typer.Exit(1)

@@ -1,8 +1,10 @@
 """The markdown report of a calibration, from its result object (nothing is solved here).
 
 Sections: what was fitted (track, car, mesh, observations, solves and wall time), the fitted values with
-their standard errors and verdicts, the correlation matrix, and the residuals of the fitted and of the
-held-out observations.
+their standard errors and verdicts, the correlation matrix, the residuals of the fitted and of the
+held-out observations (a speed trace in one row: its points' RMS), and per speed trace its figure (the
+fitted lap over the log, ``<report>-<trace id>-speed.png`` beside the report) and a table of its residuals'
+RMS by kind of point.
 """
 
 from __future__ import annotations
@@ -13,8 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from fe_strategy.data.toml_writer import write_atomic
+from fe_strategy.errors import UserError
+from fe_strategy.plots.lap import DPI
+from fe_strategy.study.calibration.result import TraceSummary, grouped
 
-__all__ = ["render_calibration", "write_calibration_report"]
+__all__ = ["figure_name", "render_calibration", "write_calibration_report", "write_trace_figures"]
 
 
 def _cell(text) -> str:
@@ -51,12 +56,23 @@ def _correlation_lines(result) -> list[str]:
     return lines
 
 
+def _trace_row(t) -> str:
+    if not t.ok:
+        return (f"| {_cell(t.id)} | speed_trace ({len(t.points)} points) | **{t.status.upper()}**: {_cell(t.message)} "
+                f"| - | {t.sd:g} | - | - | {_cell(t.source)} |")
+    return (f"| {_cell(t.id)} | speed_trace ({len(t.points)} points; RMS, mean) | RMS {t.rms():.3g} {t.unit}, mean "
+            f"{t.mean():+.3g} {t.unit} | the log | {t.sd:g} | RMS {t.rms_sd():.2f} | - | {_cell(t.source)} |")
+
+
 def _residual_lines(residuals) -> list[str]:
     if not residuals:
         return ["None."]
     lines = ["| observation | quantity | model | observed | sd | residual [sd] | residual [%] | source |",
              "|---|---|---:|---:|---:|---:|---:|---|"]
-    for r in residuals:
+    for r in grouped(residuals):
+        if isinstance(r, TraceSummary):
+            lines.append(_trace_row(r))
+            continue
         if r.ok:
             model, in_sd, pct = _g(r.model, ".5g"), f"{r.residual_sd:+.2f}", f"{r.residual_pct:+.2f}"
         else:
@@ -71,8 +87,58 @@ def _rms(values: list[float]) -> float:
     return float(np.sqrt(np.mean(np.square(values)))) if values else float("nan")
 
 
-def render_calibration(result) -> str:
-    """The report of a ``CalibrationResult`` as markdown text."""
+def _counted(residuals) -> str:
+    """How many observations; with speed traces, also how many residuals they make."""
+    n = len(grouped(residuals))
+    return str(n) if n == len(residuals) else f"{n} ({len(residuals)} residuals: a speed trace is one per point)"
+
+
+def figure_name(report_path: Path, trace_id: str) -> str:
+    """The file name of a speed trace's figure beside the report."""
+    return f"{Path(report_path).stem}-{trace_id}-speed.png"
+
+
+def _trace_lines(result, figures: dict[str, str]) -> list[str]:
+    """Per speed trace: the figure and a table of the residuals' RMS by kind of point (and the corner points)."""
+    if not result.traces:
+        return []
+    lines = ["## Speed traces", "",
+             "Residual = model - log at each point (m/s): the model's ground speed on the lap at the fitted values, "
+             "the log's speed at the same centreline distance.", ""]
+    for tr in result.traces:
+        summary = tr.summary
+        kind = "held out, never fitted" if tr.held_out else "fitted"
+        lines += [f"### `{tr.id}` ({kind}; case {tr.case_id}, log `{tr.log_path.name}`, {tr.points_label}, sd "
+                  f"{tr.sd_ms:g} m/s)", ""]
+        if tr.id in figures:
+            lines += [f"![{tr.id}: the fitted lap against the log]({figures[tr.id]})", ""]
+        lines += ["| points | n | mean residual [m/s] | RMS residual [m/s] | RMS [sd] | largest residual [m/s] "
+                  "(at s) |", "|---|---:|---:|---:|---:|---|"]
+        for kind in (None, *summary.kinds):
+            chosen = [r for r in tr.points if r.ok and (kind is None or r.point_kind == kind)]
+            if not chosen:
+                lines.append(f"| {kind or 'all'} | {len(tr.points)} | - | - | - | the solve failed |")
+                continue
+            worst = max(chosen, key=lambda r: abs(r.model - r.observed))
+            lines.append(f"| {kind or 'all'} | {len(chosen)} | {summary.mean(kind):+.3f} | {summary.rms(kind):.3f} | "
+                         f"{_rms([r.residual_sd for r in chosen]):.2f} | {worst.model - worst.observed:+.3f} (s = "
+                         f"{worst.s_m:.1f} m{', ' + worst.point_label if worst.point_label else ''}) |")
+        lines.append("")
+        if summary.kinds:
+            lines += ["| point | s [m] | model [m/s] | log [m/s] | residual [m/s] | residual [sd] |",
+                      "|---|---:|---:|---:|---:|---:|"]
+            for r in tr.points:
+                model = f"{r.model:.3f}" if r.ok else "-"
+                res = f"{r.model - r.observed:+.3f} | {r.residual_sd:+.2f}" if r.ok else "- | -"
+                lines.append(f"| {r.point_label} {r.point_kind} | {r.s_m:.1f} | {model} | {r.observed:.3f} | {res} |")
+            lines.append("")
+        else:
+            lines += ["Each point's residual is in the record (`/evaluations/model`, ids `<trace>@<s_m>`).", ""]
+    return lines
+
+
+def render_calibration(result, figures: dict[str, str] | None = None) -> str:
+    """The report of a ``CalibrationResult`` as markdown text; ``figures``: trace id -> its figure's file name."""
     fitted_ok = [r.residual_sd for r in result.fitted if r.ok]
     held_ok = [r.residual_pct for r in result.held_out if r.ok]
     unclear = [p for p in result.parameters if not p.identifiable]
@@ -81,8 +147,8 @@ def render_calibration(result) -> str:
         lines += [result.description, ""]
     lines += [
         f"Calibration file `{result.file_label}`: track `{result.track}`, car `{result.car}`, mesh "
-        f"{result.mesh[0]} x {result.mesh[1]}; {len(result.parameters)} free parameters, {len(result.fitted)} fitted "
-        f"and {len(result.held_out)} held-out observations.",
+        f"{result.mesh[0]} x {result.mesh[1]}; {len(result.parameters)} free parameters, "
+        f"{_counted(result.fitted)} fitted and {_counted(result.held_out)} held-out observations.",
         "",
         f"Solves: {result.solves} ({result.evaluations} evaluations of the residuals, {result.iterations} "
         f"iterations) in {result.wall_s:.1f} s wall time on {result.workers} worker process(es). Optimizer: "
@@ -107,7 +173,8 @@ def render_calibration(result) -> str:
         lines += ["Every free parameter is identifiable from these observations.", ""]
     lines += ["## Correlations", "", *_correlation_lines(result), "",
               "## Residuals of the fitted observations", "", *_residual_lines(result.fitted), "",
-              "## Residuals of the held-out observations (never fitted)", "", *_residual_lines(result.held_out), ""]
+              "## Residuals of the held-out observations (never fitted)", "", *_residual_lines(result.held_out), "",
+              *_trace_lines(result, figures or {})]
     outputs = [("record of every evaluation", result.record_path), ("fitted car", result.car_path),
                ("calibrated track sidecar", result.track_path)]
     lines += ["## Files", ""] + [f"- {what}: `{path}`" for what, path in outputs if path is not None]
@@ -115,9 +182,28 @@ def render_calibration(result) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
+def write_trace_figures(result, report_path: Path) -> dict[str, str]:
+    """Each speed trace's figure beside the report; trace id -> file name."""
+    from fe_strategy.plots.calibration import speed_trace_figure
+
+    out = {}
+    for tr in result.traces:
+        name = figure_name(report_path, tr.id)
+        path = Path(report_path).with_name(name)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            speed_trace_figure(tr).savefig(path, dpi=DPI)
+        except OSError as exc:
+            raise UserError(f"{path}: cannot write the speed-trace figure ({exc.strerror})") from None
+        out[tr.id] = name
+    return out
+
+
 def write_calibration_report(result, path: str | Path | None = None) -> Path:
-    """Write the report (default: the result's ``report_path``, beside the record); returns its path."""
+    """Write the report (default: the result's ``report_path``, beside the record) and each speed trace's
+    figure beside it; returns the report's path."""
     path = Path(path) if path is not None else Path(result.report_path)
-    write_atomic(path, render_calibration(result))
+    figures = write_trace_figures(result, path)
+    write_atomic(path, render_calibration(result, figures))
     result.report_path = path
     return path

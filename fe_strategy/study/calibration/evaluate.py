@@ -1,11 +1,14 @@
 """Solving a calibration's cases: one LapProblem per car, built once, every case warm from its last iterate.
 
 A ``CaseSolver`` holds the LapProblems (one per car of the calibration; track and mesh are shared) and, per
-case, the solution of its latest iterate.  Each solve of a case starts from that solution (its first solve
-is cold); a solve at a perturbed point (a finite
-difference) starts from it too but does not replace it.  ``SerialSolver`` runs the tasks in this process;
-``PoolSolver`` runs them in N spawned processes, each with its own CaseSolver that keeps its problems and
-iterates across calls: a case always goes to the same process.
+case, the solution of its latest iterate, and of every point the task tagged.  Each solve of a case starts
+from the solution of the tagged point the task names (``start_tag``), else from the latest (its first solve
+is cold); a solve at a perturbed point (a finite difference) does not replace it.  The fit starts each point
+from the best point so far and each finite difference from its own point (``fit.py``): the lap NLP has more
+than one local optimum near a braking point, and a lap started from a rejected trial point can end in
+another one, so that the same parameters give another cost (docs/logged-laps.md).  ``SerialSolver`` runs
+the tasks in this process; ``PoolSolver`` runs them in N spawned processes, each with its own CaseSolver
+that keeps its problems and iterates across calls: a case always goes to the same process.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 
 from fe_strategy.ocp.conditions import LapConditions
 from fe_strategy.study.calibration.spec import LAP_QUANTITY_UNITS
+from fe_strategy.study.calibration.speed_trace import model_speed_ms, model_trace
 
 __all__ = ["PROBLEM_FACTORY", "CaseSolver", "PoolSolver", "SerialSolver", "SolveOutcome", "SolveTask", "outcome_of",
            "problem_factory"]
@@ -52,6 +56,9 @@ class SolveTask:
     conditions: LapConditions
     sectors: tuple[tuple[float, float], ...] = ()
     keep: bool = True                 # the case's new iterate (later solves start from it); False: a perturbation
+    speed_points: tuple[float, ...] = ()   # centreline distances of the case's speed-trace points, m
+    tag: int | None = None            # with keep: the solution is also kept under this tag (a point of the fit)
+    start_tag: int | None = None      # start from the solution kept under this tag (None, or not kept: the latest)
 
 
 @dataclass
@@ -68,6 +75,9 @@ class SolveOutcome:
     propel_kwh: float = float("nan")
     regen_kwh: float = float("nan")
     sector_times_s: tuple[float, ...] = ()
+    speeds_ms: tuple[float, ...] = ()          # the lap's ground speed at the task's speed points, m/s
+    trace_s_m: tuple[float, ...] = ()          # the lap's nodes, m, and its speed there, m/s (with speed points)
+    trace_speed_ms: tuple[float, ...] = ()
     sensitivity: dict[str, float] = field(default_factory=dict)
     warm: bool = False                # started from a solution
     solve_s: float = 0.0
@@ -76,9 +86,12 @@ class SolveOutcome:
     def ok(self) -> bool:
         return self.status in ("optimal", "acceptable")
 
-    def quantity(self, name: str, sector_index: int | None = None) -> float:
+    def quantity(self, name: str, index: int | None = None) -> float:
+        """A lap figure; a sector time or a speed-trace point by its index among the task's sectors or points."""
         if name == "sector_time_s":
-            return self.sector_times_s[sector_index]
+            return self.sector_times_s[index]
+        if name == "speed_trace":
+            return self.speeds_ms[index]
         return getattr(self, name)
 
 
@@ -100,6 +113,10 @@ def outcome_of(task: SolveTask, solution, warm: bool, wall_s: float) -> SolveOut
         except KeyError:   # a solution without that figure's channels (a synthetic one) leaves it NaN
             pass
     out.sector_times_s = tuple(sector_time_s(solution, a, b) for a, b in task.sectors)
+    if task.speed_points:
+        out.speeds_ms = tuple(float(v) for v in model_speed_ms(solution, task.speed_points))
+        s, speed = model_trace(solution)
+        out.trace_s_m, out.trace_speed_ms = tuple(s.tolist()), tuple(speed.tolist())
     out.sensitivity = {k: float(v) for k, v in (getattr(solution, "sensitivity", None) or {}).items()}
     return out
 
@@ -111,6 +128,7 @@ class CaseSolver:
         self.track, self.cars, self.mesh, self.factory = track, cars, mesh, factory
         self.problems: dict[str, Any] = {}
         self.iterates: dict[str, Any] = {}
+        self.tagged: dict[tuple[str, int], Any] = {}
 
     def problem(self, car_key: str):
         if car_key not in self.problems:
@@ -118,7 +136,9 @@ class CaseSolver:
         return self.problems[car_key]
 
     def solve(self, task: SolveTask) -> SolveOutcome:
-        start = self.iterates.get(task.case_id)
+        start = self.tagged.get((task.case_id, task.start_tag)) if task.start_tag is not None else None
+        if start is None:
+            start = self.iterates.get(task.case_id)
         t0 = time.perf_counter()
         try:
             solution = self.problem(task.car_key).solve(task.conditions, warm_start=start)
@@ -127,6 +147,8 @@ class CaseSolver:
                                 warm=start is not None, solve_s=time.perf_counter() - t0)
         if task.keep and solution.stats.ok:
             self.iterates[task.case_id] = solution
+            if task.tag is not None:
+                self.tagged[(task.case_id, task.tag)] = solution
         return outcome_of(task, solution, start is not None, time.perf_counter() - t0)
 
 

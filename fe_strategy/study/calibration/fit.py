@@ -2,10 +2,14 @@
 
 Residuals are (model - observed) / sd for every fitted observation, then (p - prior) / prior_sd for every
 parameter with a prior; ``scipy.optimize.least_squares`` (trust-region reflective, within the bounds)
-minimises half their sum of squares.  The Jacobian of a lap time is the solve's own sensitivity
-(``LapSolution.sensitivity``, the envelope theorem: no extra solve); every other quantity (energy,
-temperature rise, sector times), and a lap time whose sensitivity a solve does not give, is a forward
-finite difference of warm re-solves, one per free parameter acting on the case.
+minimises half their sum of squares.  A speed trace is one residual per point of its log (``speed_trace.py``),
+each a row of the Jacobian like any scalar observation's.  The Jacobian of a lap time is the solve's own
+sensitivity (``LapSolution.sensitivity``, the envelope theorem: no extra solve); every other quantity (energy,
+temperature rise, sector times, the speeds of a trace), and a lap time whose sensitivity a solve does not
+give, is a forward finite difference of warm re-solves, one per free parameter acting on the case.  Each new
+point's laps start from those of the best point so far (lowest cost), each finite difference from its own
+point's: the lap NLP has more than one local optimum, and a rejected trial step must not become the start of
+every later solve (``evaluate.py``).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from fe_strategy.study.calibration.result import (
     FittedParameter,
     IterationProgress,
     Residual,
+    SpeedTrace,
 )
 from fe_strategy.study.calibration.spec import (
     TRACK_PARAMETERS,
@@ -86,12 +91,19 @@ class _Objective:
         self.priors = [(j, p) for j, p in enumerate(self.params) if p.prior_sd is not None]
         # Each case's sectors, in the order of its observations' sector index.
         self.sectors: dict[str, list[tuple[float, float]]] = {c.case_id: [] for c in cal.cases}
-        self.sector_index: dict[str, int] = {}
+        # Each case's speed-trace points (m), likewise: a point's index among its case's points.
+        self.speed_points: dict[str, list[float]] = {c.case_id: [] for c in cal.cases}
+        self.index: dict[str, int] = {}
         for obs in [*cal.observations, *cal.held_out]:
             if obs.sector is not None:
-                self.sector_index[obs.id] = len(self.sectors[obs.case_id])
+                self.index[obs.id] = len(self.sectors[obs.case_id])
                 self.sectors[obs.case_id].append(obs.sector)
+            elif obs.s_m is not None:
+                self.index[obs.id] = len(self.speed_points[obs.case_id])
+                self.speed_points[obs.case_id].append(obs.s_m)
         self.points: dict[bytes, dict[str, SolveOutcome]] = {}
+        self.tags: dict[bytes, int] = {}               # each point's tag: its lap is kept under it
+        self.best: tuple[float, int] | None = None      # (cost, tag) of the best point so far
         self.jacobians: dict[bytes, np.ndarray] = {}
         self.rows: list[EvaluationRow] = []
         self.solves = 0
@@ -101,9 +113,11 @@ class _Objective:
     def values(self, x: np.ndarray) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.names, x, strict=True)}
 
-    def task(self, case_id: str, values: dict[str, float], keep: bool) -> SolveTask:
+    def task(self, case_id: str, values: dict[str, float], keep: bool, tag: int | None = None,
+             start_tag: int | None = None) -> SolveTask:
         case = self.cases[case_id]
-        return SolveTask(case_id, case.car_key, case.conditions(values), tuple(self.sectors[case_id]), keep)
+        return SolveTask(case_id, case.car_key, case.conditions(values), tuple(self.sectors[case_id]), keep,
+                         tuple(self.speed_points[case_id]), tag, start_tag)
 
     def run(self, batches: list[tuple[str, dict[str, float], list[SolveTask]]],
             stop_on_failure: bool = True) -> list[dict[str, SolveOutcome]]:
@@ -129,15 +143,22 @@ class _Objective:
         key = np.asarray(x, dtype=float).tobytes()
         if key not in self.points:
             values = self.values(x)
-            tasks = [self.task(c.case_id, values, keep=True) for c in self.cal.fitted_cases]
+            # Tagged by its index; started from the best point so far, so that a rejected trial step (a lap in
+            # another local optimum of the NLP) does not become every later point's start.
+            tag, start = len(self.tags), (self.best[1] if self.best is not None else None)
+            tasks = [self.task(c.case_id, values, keep=True, tag=tag, start_tag=start) for c in self.cal.fitted_cases]
             self.points[key] = self.run([("point", values, tasks)])[0]
-            self.rows[-1] = dataclasses.replace(self.rows[-1], cost=self.cost(x))
+            self.tags[key] = tag
+            cost = self.cost(x)
+            if self.best is None or cost < self.best[0]:
+                self.best = (cost, tag)
+            self.rows[-1] = dataclasses.replace(self.rows[-1], cost=cost)
             self.record()
         return self.points[key]
 
     # ---- residuals ----------------------------------------------------------------------------
     def model_value(self, obs, outcomes: dict[str, SolveOutcome]) -> float:
-        return outcomes[obs.case_id].quantity(obs.quantity, self.sector_index.get(obs.id))
+        return outcomes[obs.case_id].quantity(obs.quantity, self.index.get(obs.id))
 
     def observation_values(self, outcomes: dict[str, SolveOutcome]) -> tuple[float, ...]:
         """Every observation's (fitted, then held-out) model value in these outcomes (NaN: not solved)."""
@@ -182,7 +203,8 @@ class _Objective:
             for j, case_ids in sorted(fd_needed.items()):
                 h = self._fd_step(j, x)
                 values = {**base, self.names[j]: base[self.names[j]] + h}
-                batches.append((f"fd:{self.names[j]}", values, [self.task(c, values, keep=False)
+                batches.append((f"fd:{self.names[j]}", values, [self.task(c, values, keep=False,
+                                                                           start_tag=self.tags[key])
                                                                  for c in sorted(case_ids)]))
                 steps.append((j, h))
             for (j, h), got in zip(steps, self.run(batches), strict=True):
@@ -214,7 +236,23 @@ def _residuals(cal: ResolvedCalibration, objective: _Objective, observations, ou
         o = outcomes[obs.case_id]
         model = objective.model_value(obs, outcomes) if o.ok else float("nan")
         out.append(Residual(obs.id, obs.label, obs.unit, model, obs.value, obs.sd, obs.case_id, obs.held_out,
-                            obs.source, o.status, "" if o.ok else o.message))
+                            obs.source, o.status, "" if o.ok else o.message, obs.s_m, obs.trace, obs.point_kind,
+                            obs.point_label))
+    return out
+
+
+def _speed_traces(cal: ResolvedCalibration, residuals: list[Residual], outcomes: dict[str, SolveOutcome]
+                  ) -> list[SpeedTrace]:
+    """Each speed trace with its log and the lap at the fit (or the held-out lap), for the report's figure."""
+    out = []
+    for trace in cal.traces:
+        o = outcomes[trace.case_id]
+        points = tuple(r for r in residuals if r.trace == trace.id)
+        out.append(SpeedTrace(
+            trace.id, trace.case_id, trace.held_out, trace.log_path, trace.points_label, trace.sd_ms, trace.source,
+            np.asarray(trace.log.s_m, dtype=float), np.asarray(trace.log.speed_ms, dtype=float),
+            np.asarray(o.trace_s_m if o.ok else (), dtype=float),
+            np.asarray(o.trace_speed_ms if o.ok else (), dtype=float), points))
     return out
 
 
@@ -254,7 +292,8 @@ def _solve_held_out(cal: ResolvedCalibration, objective: _Objective, x: np.ndarr
     if cal.held_out_cases:
         reporter.held_out_started(len(cal.held_out_cases))
         values = objective.values(x)
-        got = solve_held_out(cal, values, record_path, workers=workers, factory=factory, sectors=objective.sectors)
+        got = solve_held_out(cal, values, record_path, workers=workers, factory=factory, sectors=objective.sectors,
+                             speed_points=objective.speed_points)
         outcomes.update(got)
         objective.rows.append(EvaluationRow("held_out", values, got, float("nan"), time.perf_counter() - objective.t0,
                                             objective.observation_values(outcomes)))
@@ -326,11 +365,13 @@ def run_calibration(cal: ResolvedCalibration | str | Path, out: str | Path | Non
         solver.close()
         reporter.end()
     parameters, corr = _fitted_parameters(cal, x, jac, np.asarray(fit.active_mask))
+    fitted = _residuals(cal, objective, cal.observations, outcomes)
+    held_out = _residuals(cal, objective, cal.held_out, outcomes)
     result = CalibrationResult(
         name=cal.name, file_label=cal.file_label, description=cal.spec.description, track=cal.track.name,
         car=cal.car.name, mesh=(cal.mesh.intervals, cal.mesh.degree), parameters=parameters, correlation=corr,
-        fitted=_residuals(cal, objective, cal.observations, outcomes),
-        held_out=_residuals(cal, objective, cal.held_out, outcomes), cost=objective.cost(x),
+        fitted=fitted, held_out=held_out, traces=_speed_traces(cal, [*fitted, *held_out], outcomes),
+        cost=objective.cost(x),
         solves=objective.solves, evaluations=sum(r.kind == "point" for r in objective.rows),
         iterations=objective.iterations, wall_s=time.perf_counter() - t0, optimizer_message=str(fit.message),
         workers=n_workers, record_path=out, report_path=out.with_suffix(".md"))

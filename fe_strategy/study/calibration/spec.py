@@ -20,6 +20,13 @@
     value = 74.21
     sd = 0.05
     source = "logger, session 3"
+    [[observations]]
+    id = "trace"                     # a logged lap's speeds: one residual per point, id "trace@<s_m>"
+    power_mode = "race"
+    quantity = "speed_trace"
+    log = "laps/race_lap.csv"        # relative to this file (fe_strategy.data.logged_lap reads it)
+    points = "corners"               # or a spacing in m: points = 50.0
+    sd = 0.5                         # m/s, per point
     [[held_out]]                     # the same shape: solved at the fit, never fitted
 
 ``load_calibration(path)`` validates the file and ``resolve_calibration(spec, path)`` loads the track and
@@ -29,7 +36,7 @@ file and the field (``SpecError``), before anything is solved.  The format is in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -48,7 +55,7 @@ from fe_strategy.study.spec import CASE_ID_RE, STUDY_NAME_RE, CaseFields, MeshSp
 
 __all__ = [
     "FREE_PARAMETERS", "QUANTITIES", "CalibrationSpec", "FreeSpec", "ObservationSpec", "ResolvedCalibration",
-    "load_calibration", "parse_calibration", "resolve_calibration",
+    "TraceObservation", "load_calibration", "parse_calibration", "point_id", "resolve_calibration",
 ]
 
 #: The parameters a calibration may fit (each a case condition of ``LapConditions``).
@@ -62,7 +69,8 @@ TRACK_PARAMETERS = ("width_offset_m",)
 #: name) and the time between two distances.
 LAP_QUANTITY_UNITS = {"lap_time_s": "s", "energy_kwh": "kWh", "delta_t_k": "K", "peak_heat_kw": "kW",
                       "heat_propel_kj": "kJ", "heat_regen_kj": "kJ", "propel_kwh": "kWh", "regen_kwh": "kWh"}
-QUANTITY_UNITS = {**LAP_QUANTITY_UNITS, "sector_time_s": "s"}
+#: ``speed_trace``: a logged lap's speed at chosen points of the centreline (``speed_trace.py``), m/s.
+QUANTITY_UNITS = {**LAP_QUANTITY_UNITS, "sector_time_s": "s", "speed_trace": "m/s"}
 QUANTITIES = tuple(QUANTITY_UNITS)
 DEFAULT_MAX_EVALUATIONS = 60
 # Points on which a width offset's bound is checked against the car's width.
@@ -85,16 +93,24 @@ class FreeSpec(StrictModel):
                                                                                   "parameter's unit"))
 
 
+POINTS_ALLOWED = '"corners" (each corner\'s minimum-speed point and each straight\'s top-speed point) or a ' \
+    "spacing in m > 0 (speed_trace only)"
+
+
 class ObservationSpec(CaseFields):
     id: str = Field(json_schema_extra=_allowed("1-64 letters, digits, '_', '.', '+', '-', starting with a letter "
                                                "or digit, unique among observations and held_out"))
     quantity: Literal[QUANTITIES] = Field(json_schema_extra=_allowed(", ".join(QUANTITIES)))
-    value: float = Field(json_schema_extra=_allowed("the observed number, in the quantity's unit"))
+    value: float | None = Field(default=None, json_schema_extra=_allowed(
+        "the observed number, in the quantity's unit (not for speed_trace: the log gives the values)"))
     sd: float = Field(gt=0, json_schema_extra=_allowed("its standard deviation, a number > 0 in the quantity's "
-                                                       "unit"))
+                                                       "unit (m/s per point for speed_trace)"))
     sector: list[float] | None = Field(default=None, min_length=2, max_length=2, json_schema_extra=_allowed(
         "[s_start_m, s_end_m] along the centreline, 0 <= s_start_m < s_end_m <= the lap length (sector_time_s "
         "only)"))
+    log: str | None = Field(default=None, min_length=1, json_schema_extra=_allowed(
+        "a logged lap's CSV file, relative to the calibration file (speed_trace only)"))
+    points: float | str | None = Field(default=None, json_schema_extra=_allowed(POINTS_ALLOWED))
     source: str = Field(default="", json_schema_extra=_allowed("text: where the number comes from"))
 
     @field_validator("id")
@@ -103,6 +119,15 @@ class ObservationSpec(CaseFields):
         if not CASE_ID_RE.match(value):
             raise ValueError("not a valid observation id")
         return value
+
+    @field_validator("points", mode="before")
+    @classmethod
+    def _points_shape(cls, value):
+        if value is None or value == "corners":
+            return value
+        if isinstance(value, int | float) and not isinstance(value, bool) and np.isfinite(value) and value > 0:
+            return float(value)
+        raise ValueError("not a choice of points")
 
 
 class CalibrationSpec(StrictModel):
@@ -228,11 +253,34 @@ def _check_observations(spec: CalibrationSpec, path) -> None:
             elif obs.sector is not None:
                 raise SpecError(f"{where}: sector: only for quantity sector_time_s (this one is {obs.quantity}); "
                                 "remove it")
+            _check_trace_fields(obs, where)
     without_prior = [p.name for p in spec.free if p.prior_sd is None]
-    if len(spec.observations) < len(without_prior):
-        raise SpecError(f"{path}: observations: {len(spec.observations)} for {len(without_prior)} free parameters "
-                        f"without a prior ({', '.join(without_prior)}); give at least as many observations, or a "
-                        "prior_sd")
+    # A speed trace is many residuals (counted once its log is read, in resolve_calibration).
+    if len(spec.observations) < len(without_prior) and not any(o.quantity == "speed_trace" for o in spec.observations):
+        _too_few(path, len(spec.observations), without_prior)
+
+
+def _too_few(path, n_observations: int, without_prior: list[str]) -> None:
+    raise SpecError(f"{path}: observations: {n_observations} for {len(without_prior)} free parameters without a prior "
+                    f"({', '.join(without_prior)}); give at least as many observations, or a prior_sd")
+
+
+def _check_trace_fields(obs: ObservationSpec, where: str) -> None:
+    """A speed trace has a log, points and no value; every other quantity a value and neither log nor points."""
+    if obs.quantity == "speed_trace":
+        if obs.log is None:
+            raise SpecError(f"{where}: log: required for quantity speed_trace; give log = \"path/to/lap.csv\" (a "
+                            "logged lap, relative to the calibration file)")
+        if obs.points is None:
+            raise SpecError(f"{where}: points: required for quantity speed_trace; allowed: {POINTS_ALLOWED}")
+        if obs.value is not None:
+            raise SpecError(f"{where}: value: not for quantity speed_trace (the log gives the speeds); remove it")
+        return
+    if obs.value is None:
+        raise SpecError(f"{where}: value: required but missing; give the observed number, in the quantity's unit")
+    for key in ("log", "points"):
+        if getattr(obs, key) is not None:
+            raise SpecError(f"{where}: {key}: only for quantity speed_trace (this one is {obs.quantity}); remove it")
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -258,6 +306,8 @@ class Parameter:
 
 @dataclass(frozen=True)
 class Observation:
+    """One residual: a scalar observation of the file, or one point of a speed trace (id ``<trace id>@<s_m>``)."""
+
     id: str
     quantity: str
     value: float
@@ -266,6 +316,10 @@ class Observation:
     held_out: bool = False
     source: str = ""
     sector: tuple[float, float] | None = None
+    s_m: float | None = None                 # a speed trace's point: where on the centreline
+    trace: str | None = None                 # a speed trace's point: the id of its observation in the file
+    point_kind: str = ""                     # a speed trace's point: "corner minimum", "top speed" or ""
+    point_label: str = ""                    # ... and which corner ("T4") or straight ("T3-T4")
 
     @property
     def unit(self) -> str:
@@ -273,9 +327,36 @@ class Observation:
 
     @property
     def label(self) -> str:
+        if self.s_m is not None:
+            where = f" ({self.point_label} {self.point_kind})" if self.point_kind else ""
+            return f"{self.quantity} at s = {self.s_m:.1f} m{where}"
         if self.sector is None:
             return self.quantity
         return f"{self.quantity} [{self.sector[0]:g}, {self.sector[1]:g}] m"
+
+
+def point_id(trace_id: str, s_m: float) -> str:
+    """The residual id of a speed trace's point: ``<trace id>@<s_m>`` (s to 0.1 m)."""
+    return f"{trace_id}@{s_m:.1f}"
+
+
+@dataclass(frozen=True)
+class TraceObservation:
+    """A speed-trace observation of the file: its log, on the centreline, and the points fitted (or held out)."""
+
+    id: str
+    case_id: str
+    held_out: bool
+    log_path: Path
+    log: Any                                 # fe_strategy.data.logged_lap.LoggedLap
+    points: str | float                      # as the file gives it: "corners" or a spacing in m
+    sd_ms: float
+    source: str
+    point_ids: tuple[str, ...]
+
+    @property
+    def points_label(self) -> str:
+        return "corner minima and top speeds" if self.points == "corners" else f"every {float(self.points):g} m"
 
 
 @dataclass(frozen=True)
@@ -309,9 +390,10 @@ class ResolvedCalibration:
     cars: dict[str, Car]                     # car key -> car (the calibration's is key "")
     mesh: Mesh
     parameters: list[Parameter]
-    observations: list[Observation]          # fitted
+    observations: list[Observation]          # fitted (a speed trace: one per point)
     held_out: list[Observation]
     cases: list[CalCase]
+    traces: list[TraceObservation] = field(default_factory=list)   # the speed traces, fitted and held out
 
     @property
     def name(self) -> str:
@@ -389,11 +471,12 @@ def resolve_calibration(spec: CalibrationSpec, path: str | Path | None = None) -
     cases: dict[tuple, CalCase] = {}
     fitted_keys: dict[tuple, tuple[str, str]] = {}   # (case key, quantity, sector) -> observation where
     observations: dict[str, list[Observation]] = {"observations": [], "held_out": []}
+    traces: list[TraceObservation] = []
     for table in ("observations", "held_out"):
         for i, obs in enumerate(getattr(spec, table)):
             where = f"{shown}: {_where(table, i, obs.id)}"
             own = obs.model_dump(exclude_unset=True)
-            for key in ("id", "quantity", "value", "sd", "sector", "source"):
+            for key in ("id", "quantity", "value", "sd", "sector", "log", "points", "source"):
                 own.pop(key, None)
             given = merge_case_fields(defaults, own)
             ref = resolve_ref(given.pop("car", None) or spec.car, base)
@@ -410,7 +493,8 @@ def resolve_calibration(spec: CalibrationSpec, path: str | Path | None = None) -
                 raise SpecError(f"{where}: sector = {obs.sector}: beyond the lap; allowed: s_end_m at most the lap "
                                 f"length {length:.1f} m of {track.name}")
             key = _case_key(resolved, car_key)
-            what = (key, obs.quantity, tuple(obs.sector) if obs.sector else None)
+            log_path = _log_path(obs.log, base) if obs.log is not None else None
+            what = (key, obs.quantity, tuple(obs.sector) if obs.sector else None, log_path)
             if table == "held_out" and what in fitted_keys:
                 raise SpecError(f"{where}: the same case fields and quantity as {fitted_keys[what]}, which is "
                                 "fitted; a held-out observation must differ from every fitted one")
@@ -418,8 +502,56 @@ def resolve_calibration(spec: CalibrationSpec, path: str | Path | None = None) -
                 fitted_keys.setdefault(what, f"observations[{i}] (id {obs.id!r})")
             if key not in cases:  # the observations come first: a held-out one may share a fitted case's lap
                 cases[key] = CalCase(obs.id, car_key, given, applies, held_out=(table == "held_out"))
+            if obs.quantity == "speed_trace":
+                trace, points = _speed_trace(obs, log_path, track, cases[key].case_id, table == "held_out", where)
+                traces.append(trace)
+                observations[table].extend(points)
+                continue
             observations[table].append(Observation(
                 obs.id, obs.quantity, float(obs.value), float(obs.sd), cases[key].case_id, table == "held_out",
                 obs.source, tuple(obs.sector) if obs.sector else None))
+    without_prior = [p.name for p in parameters if p.prior_sd is None]
+    if len(observations["observations"]) < len(without_prior):
+        _too_few(shown, len(observations["observations"]), without_prior)
     return ResolvedCalibration(spec, path, track, track_ref, car, car_ref, cars, mesh, parameters,
-                               observations["observations"], observations["held_out"], list(cases.values()))
+                               observations["observations"], observations["held_out"], list(cases.values()), traces)
+
+
+def _log_path(log: str, base: Path | None) -> Path:
+    """A speed trace's log, relative to the calibration file's folder."""
+    p = Path(log).expanduser()
+    if not p.is_absolute() and base is not None:
+        p = base / p
+    return p.resolve()
+
+
+def _speed_trace(obs: ObservationSpec, log_path: Path, track: Track, case_id: str, held_out: bool, where: str
+                 ) -> tuple[TraceObservation, list[Observation]]:
+    """Read a speed trace's log onto the centreline and expand it into one observation per point."""
+    from fe_strategy.data.logged_lap import read_logged_lap
+    from fe_strategy.study.calibration.speed_trace import trace_points
+
+    if obs.points != "corners" and float(obs.points) > float(track.length_m):
+        raise SpecError(f"{where}: points = {obs.points!r}: a spacing longer than the lap ({float(track.length_m):.1f} "
+                        f"m of {track.name}); allowed: {POINTS_ALLOWED}, at most the lap length")
+    if not log_path.is_file():
+        what = "is a folder, not a file" if log_path.is_dir() else "no such file"
+        raise SpecError(f"{where}: log = {obs.log!r}: {what} ({log_path}); give a logged lap's CSV, relative to "
+                        "the calibration file")
+    try:
+        log = read_logged_lap(log_path, track)
+    except UserError as exc:
+        raise SpecError(f"{where}: log = {obs.log!r}: {exc}") from None
+    chosen = trace_points(log, track, obs.points)
+    if not chosen:
+        raise SpecError(f"{where}: points = {obs.points!r}: chooses no point of the log {log_path} (it covers s = "
+                        f"{float(np.min(log.s_m)):.1f} to {float(np.max(log.s_m)):.1f} m of {track.name}'s "
+                        f"{float(track.length_m):.1f} m); allowed: {POINTS_ALLOWED}, at most the lap length")
+    s = np.array([p.s_m for p in chosen])
+    observed = np.asarray(log.speed_at(s), dtype=float)
+    points = [Observation(point_id(obs.id, p.s_m), "speed_trace", float(v), float(obs.sd), case_id, held_out,
+                          obs.source, None, float(p.s_m), obs.id, p.kind, p.label)
+              for p, v in zip(chosen, observed, strict=True)]
+    trace = TraceObservation(obs.id, case_id, held_out, log_path, log, obs.points, float(obs.sd), obs.source,
+                             tuple(p.id for p in points))
+    return trace, points
