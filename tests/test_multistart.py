@@ -46,3 +46,25 @@ def test_every_start_is_recorded_and_the_fastest_is_kept(free):
 def test_the_kept_lap_is_a_local_optimum(lap, free):
     again = lap.solve(power_mode="race", energy_cap_kwh=0.6, warm_start=free)
     assert again.stats.warm_started and again.lap_time_s == pytest.approx(free.lap_time_s, rel=1e-5)
+
+
+def test_ranked_starts_refine_one_start_and_keep_a_converged_local_optimum(free):
+    """``full_stage_starts = 1``: both starts run the guess stage, one (the faster guess lap) the 7-DOF
+    stage; that start's stages are the ones the all-starts solve ran for it, so its lap is that start's lap
+    there (whichever optimum each start lands in on this machine), never faster than the all-starts lap."""
+    ranked_lap = fe.Lap(fe.load_track("test_circuit"), fe.load_car("gen2"), mesh=fe.Mesh(intervals=40),
+                        options=fe.SolverOptions(full_stage_starts=1))
+    ranked = ranked_lap.solve(power_mode="race", energy_cap_kwh=0.6)
+    st = ranked.stats
+    assert st.status == "optimal"
+    lines = list(fe.SolverOptions().cold_starts)
+    assert [s.start for s in st.stages if s.stage == "quasi_static"] == lines
+    full = [s.start for s in st.stages if s.stage == "full"]
+    guess_laps = {s["line"]: s["guess_lap_time_s"] for s in st.starts}
+    assert full == [min(guess_laps, key=guess_laps.get)]
+    assert [s["refined"] for s in st.starts].count(True) == 1
+    all_starts = {s["line"]: s["lap_time_s"] for s in free.stats.starts}
+    assert ranked.lap_time_s == pytest.approx(all_starts[full[0]], rel=1e-9)
+    assert ranked.lap_time_s >= free.lap_time_s * (1 - 1e-9)
+    # The guess stage (quasi-static wheels) is the slower car of the homotopy: its lap bounds the 7-DOF one.
+    assert ranked.lap_time_s < min(guess_laps.values())

@@ -25,10 +25,11 @@ class _Transcription:
         return True
 
 
-def _problem(lines, coarse=None, intervals=40):
-    return types.SimpleNamespace(options=types.SimpleNamespace(cold_starts=tuple(lines)),
+def _problem(lines, coarse=None, intervals=40, full_stage_starts=0):
+    return types.SimpleNamespace(options=types.SimpleNamespace(cold_starts=tuple(lines),
+                                                               full_stage_starts=full_stage_starts),
                                  mesh=types.SimpleNamespace(intervals=intervals),
-                                 coarse_problem=lambda: coarse)
+                                 coarse_problem=lambda: coarse, transcription=lambda variant: _Transcription())
 
 
 @pytest.fixture
@@ -108,3 +109,68 @@ def test_a_failed_refinement_falls_back_to_the_homotopy_on_the_mesh_from_the_bes
     _, xopt, _, _ = policy._cold(_problem(("a", "b"), coarse=coarse, intervals=120), None, [], [])
     assert refinement["refine"] == ["b"] and refinement["fine_homotopy"] == ["b"]
     assert xopt["line"] == "b" and "mesh" not in xopt
+
+
+@pytest.fixture
+def two_stages(monkeypatch):
+    """Each start line's guess-stage (status, lap) and 7-DOF (status, lap); the stand-ins return them and
+    record which lines ran the 7-DOF stage."""
+    table: dict = {"guess": {}, "full": {}, "ran_full": []}
+
+    def guess_stage(problem, conditions, stages, line, qs):
+        status, lap = table["guess"][line]
+        record = SolveStage(stage="quasi_static", start=line, ipopt_status=status)
+        stages.append(record)
+        return {"line": line, "lap": lap, "stage": "guess"}, record, None
+
+    def full_stage(problem, conditions, stages, line, qs, x_qs):
+        table["ran_full"].append(line)
+        status, lap = table["full"][line]
+        record = SolveStage(stage="full", start=line, ipopt_status=status)
+        stages.append(record)
+        return _Transcription(), {"line": line, "lap": lap, "stage": "full"}, None, record
+
+    monkeypatch.setattr(policy, "_guess_stage", guess_stage)
+    monkeypatch.setattr(policy, "_full_stage", full_stage)
+    monkeypatch.setattr(policy, "lap_time_s", lambda problem, tr, xopt, conditions: xopt["lap"])
+    return table
+
+
+@pytest.mark.parametrize("order", [("a", "b", "c"), ("c", "a", "b")])
+def test_ranked_starts_run_the_7dof_stage_from_the_fastest_guess_stage_laps_only(two_stages, order):
+    # c's guess stage is the fastest, a's the slowest; their 7-DOF laps rank otherwise (b fastest).
+    two_stages["guess"].update({"a": (SUCCESS, 41.0), "b": (SUCCESS, 40.6), "c": (SUCCESS, 40.5)})
+    two_stages["full"].update({"a": (SUCCESS, 39.0), "b": (SUCCESS, 39.8), "c": (SUCCESS, 39.9)})
+    starts: list[dict] = []
+    _, xopt, _, record = policy._multistart(_problem(order, full_stage_starts=2), None, [], starts)
+    # k = 2: c and b, in the order of their guess laps; a is never run on the 7-DOF car, even though its
+    # 7-DOF lap would have been the fastest (that is the option's bargain).
+    assert two_stages["ran_full"] == ["c", "b"]
+    assert xopt["line"] == "b" and xopt["stage"] == "full" and record.start == "b"
+    by_line = {s["line"]: s for s in starts}
+    assert [s["line"] for s in starts] == list(order)
+    assert by_line["a"]["refined"] is False and by_line["a"]["lap_time_s"] is None
+    assert by_line["a"]["guess_lap_time_s"] == 41.0
+    assert by_line["b"]["refined"] and by_line["b"]["lap_time_s"] == 39.8
+    assert by_line["c"]["lap_time_s"] == 39.9
+
+
+def test_a_failed_7dof_stage_hands_its_place_to_the_next_start(two_stages):
+    # The fastest guess lap's 7-DOF stage fails; a failed guess stage ranks after every converged one.
+    two_stages["guess"].update({"a": (FAILED, 30.0), "b": (SUCCESS, 40.5), "c": (SUCCESS, 40.6)})
+    two_stages["full"].update({"a": (SUCCESS, 39.0), "b": (FAILED, 39.5), "c": (SUCCESS, 39.9)})
+    starts: list[dict] = []
+    _, xopt, _, _ = policy._multistart(_problem(("a", "b", "c"), full_stage_starts=1), None, [], starts)
+    assert two_stages["ran_full"] == ["b", "c"]
+    assert xopt["line"] == "c"
+    by_line = {s["line"]: s for s in starts}
+    assert by_line["b"]["status"] == "failed" and by_line["b"]["lap_time_s"] is None and by_line["b"]["refined"]
+    assert by_line["a"]["guess_lap_time_s"] is None and not by_line["a"]["refined"]
+
+
+def test_with_no_converged_7dof_lap_every_start_is_tried_and_the_last_returned(two_stages):
+    two_stages["guess"].update({"a": (SUCCESS, 40.5), "b": (SUCCESS, 40.6)})
+    two_stages["full"].update({"a": (FAILED, 39.0), "b": (FAILED, 39.5)})
+    _, xopt, _, record = policy._multistart(_problem(("a", "b"), full_stage_starts=1), None, [], [])
+    assert two_stages["ran_full"] == ["a", "b"]
+    assert xopt["line"] == "b" and record.ipopt_status == FAILED

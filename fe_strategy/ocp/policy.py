@@ -201,25 +201,76 @@ def _cold(problem, conditions: LapConditions, stages: list[SolveStage], starts: 
 
 def _multistart(problem, conditions: LapConditions, stages: list[SolveStage], starts: list[dict]):
     """The homotopy from each start line of ``SolverOptions.cold_starts``; the fastest converged lap
-    without pedal overlap wins (else the last start's result).  ``starts`` gets each start's outcome."""
+    without pedal overlap wins (else the last start's result).  ``starts`` gets each start's outcome.
+    With ``SolverOptions.full_stage_starts`` k >= 1 the starts are ranked by their guess-stage laps and
+    only the k fastest run the 7-DOF stage (``_ranked_multistart``)."""
+    if problem.options.full_stage_starts > 0:
+        return _ranked_multistart(problem, conditions, stages, starts, problem.options.full_stage_starts)
     best = last = None
     for line in problem.options.cold_starts:
         last = _homotopy(problem, conditions, stages, line)
-        tr, xopt, _, record = last
-        if record.ipopt_status == USER_STOP or status_of(record.ipopt_status)[0] == "infeasible":
+        if _stops(last[3]):
             return last     # Ctrl-C, or a lap that cannot be driven from any start
-        lap = None
-        if tr.variant == "full" and converged(record.ipopt_status):
-            if not tr.overlap_free(xopt):
-                xopt, record, duals = _without_overlap(problem, conditions, xopt, stages, line)
-                last = (tr, xopt, duals, record)
-            if converged(record.ipopt_status) and tr.overlap_free(xopt):
-                lap = lap_time_s(problem, tr, xopt, conditions)
-        starts.append({"line": line, "status": status_of(record.ipopt_status)[0], "lap_time_s": lap,
+        last, lap = _overlap_free_lap(problem, conditions, stages, line, last)
+        starts.append({"line": line, "status": status_of(last[3].ipopt_status)[0], "lap_time_s": lap,
                        "intervals": problem.mesh.intervals})
         if lap is not None and (best is None or lap < best[0]):
             best = (lap, last)
     return best[1] if best is not None else last
+
+
+def _ranked_multistart(problem, conditions: LapConditions, stages: list[SolveStage], starts: list[dict], k: int):
+    """Every start's guess stage, then the 7-DOF stage from the k fastest guess-stage laps (converged ones
+    first; a start whose 7-DOF lap fails hands its place to the next).  The fastest converged 7-DOF lap
+    without pedal overlap wins, else the last one run.  ``starts`` gets each start's outcome, with its
+    guess-stage lap (``guess_lap_time_s``) and whether it ran the 7-DOF stage (``refined``)."""
+    guessed = []
+    qs = problem.transcription("quasi_static")
+    for line in problem.options.cold_starts:
+        x_qs, record, duals_qs = _guess_stage(problem, conditions, stages, line, qs)
+        if _stops(record):
+            return qs, x_qs, duals_qs, record
+        lap_qs = lap_time_s(problem, qs, x_qs, conditions) if converged(record.ipopt_status) else None
+        guessed.append((lap_qs, line, x_qs, record))
+    ranked = sorted(guessed, key=lambda g: (g[0] is None, g[0] or 0.0))
+    best = last = None
+    refined = 0
+    outcome = {}
+    for lap_qs, line, x_qs, record in ranked:
+        if refined >= k and best is not None:
+            outcome[line] = (status_of(record.ipopt_status)[0], None, lap_qs, False)
+            continue
+        last = _full_stage(problem, conditions, stages, line, qs, x_qs)
+        if _stops(last[3]):
+            return last
+        refined += 1
+        last, lap = _overlap_free_lap(problem, conditions, stages, line, last)
+        outcome[line] = (status_of(last[3].ipopt_status)[0], lap, lap_qs, True)
+        if lap is not None and (best is None or lap < best[0]):
+            best = (lap, last)
+    for line in problem.options.cold_starts:
+        status, lap, lap_qs, ran = outcome[line]
+        starts.append({"line": line, "status": status, "lap_time_s": lap, "guess_lap_time_s": lap_qs,
+                       "refined": ran, "intervals": problem.mesh.intervals})
+    return best[1] if best is not None else last
+
+
+def _stops(record: SolveStage) -> bool:
+    """Ctrl-C, or a lap that cannot be driven from any start: the multi-start ends there."""
+    return record.ipopt_status == USER_STOP or status_of(record.ipopt_status)[0] == "infeasible"
+
+
+def _overlap_free_lap(problem, conditions: LapConditions, stages: list[SolveStage], line: str, result):
+    """A start's result with a converged lap that overlaps the pedals re-solved at the full weight, and its lap
+    time (None unless converged and overlap-free)."""
+    tr, xopt, _, record = result
+    if tr.variant != "full" or not converged(record.ipopt_status):
+        return result, None
+    if not tr.overlap_free(xopt):
+        xopt, record, duals = _without_overlap(problem, conditions, xopt, stages, line)
+        result = (tr, xopt, duals, record)
+    ok = converged(record.ipopt_status) and tr.overlap_free(xopt)
+    return result, (lap_time_s(problem, tr, xopt, conditions) if ok else None)
 
 
 def _refine(problem, coarse, coarse_tr: Transcription, coarse_x: np.ndarray, conditions: LapConditions,
@@ -253,10 +304,10 @@ def _carried(problem, coarse_tr: Transcription, coarse_x: np.ndarray, record: So
 def _homotopy(problem, conditions: LapConditions, stages: list[SolveStage], line: str):
     """Quasi-static wheels from the quasi-steady guess along ``line``, then the 7-DOF car."""
     qs = problem.transcription("quasi_static")
-    guess = quasi_static_guess(problem.track, conditions.car(problem.car), problem.s_nodes,
-                               conditions.power_limit_kw, line_name=line)
-    return _two_stages(problem, conditions, stages, line, qs, qs.pack(guess), (Stage.QUASI_STATIC, Stage.FULL),
-                       go_on=lambda status: status != USER_STOP and status_of(status)[0] != "infeasible")
+    x_qs, record, duals_qs = _guess_stage(problem, conditions, stages, line, qs)
+    if _stops(record):
+        return qs, x_qs, duals_qs, record
+    return _full_stage(problem, conditions, stages, line, qs, x_qs)
 
 
 def _two_stages(problem, conditions: LapConditions, stages: list[SolveStage], line: str, qs: Transcription,
@@ -268,9 +319,26 @@ def _two_stages(problem, conditions: LapConditions, stages: list[SolveStage], li
     stages.append(record)
     if not go_on(record.ipopt_status):
         return qs, x_qs, duals_qs, record
+    return _full_stage(problem, conditions, stages, line, qs, x_qs, names[1])
+
+
+def _guess_stage(problem, conditions: LapConditions, stages: list[SolveStage], line: str, qs: Transcription):
+    """The homotopy's first stage: the quasi-static-wheel NLP from the quasi-steady guess along ``line``."""
+    guess = quasi_static_guess(problem.track, conditions.car(problem.car), problem.s_nodes,
+                               conditions.power_limit_kw, line_name=line)
+    x_qs, record, duals_qs = qs.run(conditions, qs.pack(guess), Stage.QUASI_STATIC, warm=False)
+    record.start = line
+    stages.append(record)
+    return x_qs, record, duals_qs
+
+
+def _full_stage(problem, conditions: LapConditions, stages: list[SolveStage], line: str, qs: Transcription,
+                x_qs: np.ndarray, name: Stage = Stage.FULL):
+    """The 7-DOF car from a quasi-static-wheel lap, wheel speeds rebuilt from its slips; recorded under
+    ``name`` and ``line``."""
     full = problem.transcription("full")
     full_guess = _full_from_quasi_static(problem, qs, qs.unpack(x_qs), conditions)
-    xopt, record, duals = full.run(conditions, full.pack(full_guess), names[1], warm=False)
+    xopt, record, duals = full.run(conditions, full.pack(full_guess), name, warm=False)
     record.start = line
     stages.append(record)
     return full, xopt, duals, record
