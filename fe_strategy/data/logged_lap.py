@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fe_strategy.data.toml_file import read_text_file
 from fe_strategy.data.track.io import lat_lon_to_xy
 from fe_strategy.errors import UserError
 
@@ -221,14 +222,7 @@ def split_name(name: str) -> tuple[str, str | None]:
 
 
 def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
-    if not path.is_file():
-        raise UserError(f"{path}: file not found")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError:
-        raise UserError(f"{path}: not a text file (cannot decode as UTF-8); give a CSV log") from None
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read the file ({exc.strerror})") from None
+    text = read_text_file(path, encoding="utf-8-sig", hint="give a CSV log")
     lines = text.splitlines()
     last = next((ln for ln in reversed(lines) if ln.strip()), "")
     delimiter = ";" if ";" in last else "\t" if "\t" in last else ","

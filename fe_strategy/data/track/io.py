@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fe_strategy.data.toml_file import read_text_file
 from fe_strategy.errors import UserError, where
 
 # Mean Earth radius (IUGG R1), m.  An equirectangular projection about the first point agrees with
@@ -184,14 +185,7 @@ def read_data(path: Path) -> RawTrace:
     if suffix not in DATA_SUFFIXES:
         raise UserError(f"{path}: unknown file format '{path.suffix or '(no suffix)'}'; allowed are "
                         f"{', '.join(DATA_SUFFIXES)} data files or a .toml sidecar")
-    if not path.is_file():
-        raise UserError(f"{path}: file not found")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise UserError(f"{path}: not a text file (cannot decode as UTF-8)") from None
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read the file ({exc.strerror})") from None
+    text = read_text_file(path)
     if suffix == ".csv":
         return _read_csv(path, text)
     try:
