@@ -2,9 +2,9 @@
 
 ``speed_trace_figure(trace)`` takes a ``fe_strategy.study.calibration.result.SpeedTrace`` (duck-typed: the
 log's and the model's s and speed, and the points' residuals) and draws, against the centreline distance,
-the log (grey), the model's lap at the fitted values (blue) and the trace's points (fitted or held out) (corner minima and top
-speeds labelled); underneath, model - log at each point with the +/- sd band.  Speeds in m/s, as the
-calibration's residuals.  Writing the PNG is ``fe_strategy.report.calibration``.
+the log (grey), the model's lap at the fitted values (blue) and the trace's points, fitted or held out
+(corner minima and top speeds labelled); underneath, model - log at each point with the +/- sd band.
+Speeds in m/s, as the calibration's residuals.  Writing the PNG is ``fe_strategy.report.calibration``.
 """
 
 from __future__ import annotations
