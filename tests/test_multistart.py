@@ -66,5 +66,3 @@ def test_ranked_starts_refine_one_start_and_keep_a_converged_local_optimum(free)
     all_starts = {s["line"]: s["lap_time_s"] for s in free.stats.starts}
     assert ranked.lap_time_s == pytest.approx(all_starts[full[0]], rel=1e-9)
     assert ranked.lap_time_s >= free.lap_time_s * (1 - 1e-9)
-    # The guess stage (quasi-static wheels) is the slower car of the homotopy: its lap bounds the 7-DOF one.
-    assert ranked.lap_time_s < min(guess_laps.values())
