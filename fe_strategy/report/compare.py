@@ -35,8 +35,8 @@ from fe_strategy.report.sectors import corner_boundaries
 
 # Spacing of the common grid, m.
 GRID_STEP_M = 1.0
-# Braking: a deceleration above this, m/s^2 (0.8 g: above lift-and-coast on the regen paddle at speed, about
-# 0.6 g on the reference lap, below the hard braking of every braking zone, 1.1-1.6 g).
+# Braking: a deceleration above this, m/s^2: between lift-and-coast and hard braking (docs/decisions.md,
+# "Logged laps: the braking threshold").
 BRAKE_DECEL_MS2 = 8.0
 # The deceleration is the speed trace's, averaged over this distance (a logged speed is noisy), m.
 BRAKE_SMOOTH_M = 20.0

@@ -48,7 +48,7 @@ def held_out_study(cal: ResolvedCalibration, values: dict[str, float]):
 
 def solve_held_out(cal: ResolvedCalibration, values: dict[str, float], record_path: Path, *, workers: int,
                    factory: Callable[..., Any], sectors: dict[str, list[tuple[float, float]]],
-                   speed_points: dict[str, list[float]] | None = None) -> dict[str, SolveOutcome]:
+                   speed_points: dict[str, list[float]]) -> dict[str, SolveOutcome]:
     """Solve the held-out cases as a study; each case's outcome (its figures, or its failure) by case id.
     ``sectors`` and ``speed_points``: each case's sectors and speed-trace points, in its observations' order."""
     out = held_out_path(record_path)
@@ -57,7 +57,7 @@ def solve_held_out(cal: ResolvedCalibration, values: dict[str, float], record_pa
     for summary in run.summaries:
         case = next(c for c in cal.held_out_cases if c.case_id == summary.case_id)
         task = SolveTask(case.case_id, case.car_key, case.conditions(values), tuple(sectors[case.case_id]),
-                         speed_points=tuple((speed_points or {}).get(case.case_id, ())))
+                         speed_points=tuple(speed_points[case.case_id]))
         if summary.ok and summary.has_trajectory:
             outcomes[case.case_id] = outcome_of(task, results.load_solution(out, case.case_id),
                                                 warm=bool(summary.warm_start_from), wall_s=summary.solve_time_s)

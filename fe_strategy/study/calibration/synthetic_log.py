@@ -14,9 +14,8 @@ before the GPS and scale it to the circuit's length, and a driven line's distanc
 
 ``continued_lap(problem, mode, start, base, truth)`` solves the lap at ``truth`` by continuation from
 ``start`` (the lap at ``base``): the parameters moved in equal steps, each solve warm from the one before.
-The lap NLP has more than one local optimum near a braking point: on test_circuit at 30 intervals the
-truth of tools/synthetic_speed_trace.py solved in one jump from the car's lap is 39.3078 s, by continuation
-39.2750 s, cold 39.2711 s (the braking into T4 differs).  A calibration walks from the car's values in small
+The lap NLP has more than one local optimum near a braking point (docs/decisions.md, "Synthetic logs: the
+truth by continuation").  A calibration walks from the car's values in small
 warm steps, so the truth it can recover is the lap such a walk reaches: a synthetic log is sampled from it.
 """
 
