@@ -20,7 +20,9 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def lap():
-    return fe.Lap(fe.load_track("test_circuit"), fe.load_car("gen2"), mesh=fe.Mesh(intervals=40))
+    # Every start through both stages, so each start's own 7-DOF lap is recorded.
+    return fe.Lap(fe.load_track("test_circuit"), fe.load_car("gen2"), mesh=fe.Mesh(intervals=40),
+                  options=fe.SolverOptions(full_stage_starts=0))
 
 
 @pytest.fixture(scope="module")

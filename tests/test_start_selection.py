@@ -13,7 +13,7 @@ import types
 import pytest
 
 from fe_strategy.ocp import policy
-from fe_strategy.ocp.solution import SolveStage
+from fe_strategy.ocp.solution import SolveStage, SolveStats, start_spread_s
 
 SUCCESS, FAILED = "Solve_Succeeded", "Maximum_Iterations_Exceeded"
 
@@ -153,6 +153,21 @@ def test_ranked_starts_run_the_7dof_stage_from_the_fastest_guess_stage_laps_only
     assert by_line["a"]["guess_lap_time_s"] == 41.0
     assert by_line["b"]["refined"] and by_line["b"]["lap_time_s"] == 39.8
     assert by_line["c"]["lap_time_s"] == 39.9
+    # The spreads a results file reports: the refined starts' 7-DOF laps, and every start's guess lap.
+    assert start_spread_s(starts) == pytest.approx(39.9 - 39.8)
+    assert start_spread_s(starts, "guess_lap_time_s") == pytest.approx(41.0 - 40.5)
+
+
+def test_one_refined_start_has_no_7dof_spread_but_a_guess_lap_spread(two_stages):
+    two_stages["guess"].update({"a": (SUCCESS, 40.6), "b": (SUCCESS, 40.5)})
+    two_stages["full"].update({"a": (SUCCESS, 39.0), "b": (SUCCESS, 39.8)})
+    starts: list[dict] = []
+    policy._multistart(_problem(("a", "b"), full_stage_starts=1), None, [], starts)
+    stats = SolveStats(status="optimal", ipopt_status=SUCCESS, message="", iterations=0, solve_time_s=0.0,
+                       time_in_functions_s=0.0, time_in_solver_s=0.0, n_variables=0, n_constraints=0,
+                       starts=starts)
+    assert stats.start_spread_s is None
+    assert stats.guess_spread_s == pytest.approx(0.1)
 
 
 def test_a_failed_7dof_stage_hands_its_place_to_the_next_start(two_stages):

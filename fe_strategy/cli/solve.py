@@ -73,6 +73,9 @@ def summary_table(summaries, title: str, sources: dict[str, str] | None = None) 
         note = "" if s.status == "optimal" else f"{s.ipopt_status}: {s.message}" if s.ipopt_status else s.message
         if s.start_spread_s is not None:
             note = (note + "; " if note else "") + f"cold-start spread {s.start_spread_s:.3f} s"
+        elif s.guess_spread_s is not None:
+            refined = ", ".join(st["line"] for st in s.starts if st.get("refined"))
+            note = (note + "; " if note else "") + f"guess-lap spread {s.guess_spread_s:.3f} s, {refined} refined"
         table.add_row(escape(s.case_id), status, *figures, _fmt(s.solve_time_s, ".1f"), str(s.iterations),
                       escape(s.warm_start_from or "cold"), escape(note))
     return table
@@ -286,6 +289,12 @@ def show(
         spread, worst = max(spreads)
         console.print(escape(f"cold starts: {len(spreads)} cases solved from {len(summaries[0].starts) or 2}+ "
                              f"starts; largest spread {spread:.3f} s ({worst}), the fastest start kept"))
+    ranked = [(s.guess_spread_s, s.case_id) for s in summaries
+              if s.start_spread_s is None and s.guess_spread_s is not None]
+    if ranked:
+        spread, worst = max(ranked)
+        console.print(escape(f"ranked cold starts: {len(ranked)} cases refined from the fastest guess lap; largest "
+                             f"guess-lap spread {spread:.3f} s ({worst})"))
 
 
 @app.command("plot")

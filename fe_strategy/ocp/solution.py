@@ -75,9 +75,10 @@ class SolveStage:
         return out
 
 
-def start_spread_s(starts: list[dict]) -> float | None:
-    """The slowest minus the fastest converged cold start's lap, s (None with fewer than two)."""
-    laps = [st["lap_time_s"] for st in starts if st.get("lap_time_s") is not None]
+def start_spread_s(starts: list[dict], key: str = "lap_time_s") -> float | None:
+    """The slowest minus the fastest converged cold start's lap, s (None with fewer than two); ``key``
+    "guess_lap_time_s" gives the spread of the starts' guess-stage laps (the ranked multi-start's)."""
+    laps = [st[key] for st in starts if st.get(key) is not None]
     return max(laps) - min(laps) if len(laps) >= 2 else None
 
 
@@ -106,6 +107,10 @@ class SolveStats:
     @property
     def start_spread_s(self) -> float | None:
         return start_spread_s(self.starts)
+
+    @property
+    def guess_spread_s(self) -> float | None:
+        return start_spread_s(self.starts, "guess_lap_time_s")
 
     @property
     def warm_started(self) -> bool:

@@ -195,6 +195,10 @@ class CaseSummary:
         return start_spread_s(self.starts)
 
     @property
+    def guess_spread_s(self) -> float | None:
+        return start_spread_s(self.starts, "guess_lap_time_s")
+
+    @property
     def ok(self) -> bool:
         return self.status in OK_STATUSES
 
@@ -222,6 +226,7 @@ class CaseSummary:
         out["resolves"] = list(self.resolves)
         out["cold_starts"] = list(self.starts)
         out["start_spread_s"] = _num(self.start_spread_s)
+        out["guess_spread_s"] = _num(self.guess_spread_s)
         if ok:
             out["sensitivity"] = {name: {"value": _num(value), "unit": SENSITIVITY_UNITS.get(name, "")}
                                   for name, value in self.sensitivity.items()}
