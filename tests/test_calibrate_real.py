@@ -15,7 +15,8 @@ start values (the study runner's best-lap rule): a single cold start lands in an
 another floating-point path (measured: the 100 kW lap cold 43.709 s compiled, 43.758 s under CasADi's VM;
 warm from the start's lap 43.7087 s in both), and a fit to a lap its own warm chain cannot reach would
 recover the wrong mass (972 kg, docs/testing.md, "Spread across environments").  For the same reason the
-cold solves run both starts (the default, decisions.md "Multi-start cold solves"): with the racing line
+cold solves run both starts through both stages (`full_stage_starts = 0`, not the default one refined start:
+decisions.md "Multi-start cold solves"): with the racing line
 alone, the 100 kW lap at the start values landed 0.14 s slow on another floating-point path (43.165 s
 against 43.027 s, once the regen share and the brake bias became NLP parameters, 2026-12-18), the fit's
 warm chain followed that branch, and it ended at 885 kg.
@@ -42,8 +43,8 @@ TRUTH = {"mass_kg": 950.0, "width_offset_m": -0.5}
 START = {"mass_kg": 900.0, "width_offset_m": 0.0}
 LAP_SD_S = 0.005
 CASES = {"p100": {"power_limit_kw": 100.0}, "capped": {"power_mode": "race", "energy_cap_kwh": 0.5}}
-# Both cold starts (the default): the first solve of each lap is cold, the rest are warm.
-OPTIONS = SolverOptions()
+# Both cold starts refined: the first solve of each lap is cold, the rest are warm.
+OPTIONS = SolverOptions(full_stage_starts=0)
 
 
 def _toml_fields(fields: dict) -> str:
