@@ -19,18 +19,22 @@ $(STAMP): pyproject.toml | $(BIN)/python
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# Test files in TEST_WORKERS processes (pytest-xdist); each file stays in one process, so a module's NLP
+# is built once.  TEST_WORKERS=0 runs them in this process.
+TEST_WORKERS ?= 2
+
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # The fast tests alone (no real optimal-control solve): a minute or two.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow"
 
 # The real-solver tests on another floating-point path: CasADi's VM instead of the compiled NLP functions.
 # Run it before a submission that changes a numerical test or a solved number (docs/testing.md).
 test-portable: $(STAMP)
-	FE_STRATEGY_CODEGEN=0 $(BIN)/python -m pytest -q -m slow
+	FE_STRATEGY_CODEGEN=0 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m slow
 
 demo: $(STAMP)
 	$(BIN)/fe-strategy track summary --plot-dir results/tracks

@@ -76,13 +76,17 @@ def test_cold_start_converges_and_reports_statistics(problem, laps):
     _ok(free)
     st = free.stats
     assert st.iterations > 0 and st.n_variables > 1000 and st.n_constraints > 1000
-    # Every cold start runs the homotopy, quasi-static wheels then the full car (decisions.md, "Multi-start
-    # cold solves"); a full stage that converged with the pedals overlapping is re-solved from itself at ten
-    # times the weight (decisions.md, "Pedal overlap"), which a floating-point path may or may not need.
+    # Every cold start runs the guess stage (quasi-static wheels), and the start of the fastest guess lap the
+    # full car (decisions.md, "Multi-start ranked by the guess stage"); a full stage that converged with the
+    # pedals overlapping is re-solved from itself at ten times the weight (decisions.md, "Pedal overlap"),
+    # which a floating-point path may or may not need.
     starts = problem.options.cold_starts
+    assert problem.options.full_stage_starts == 1
     homotopy = [s for s in st.stages if s.stage != Stage.OVERLAP_PENALTY]
-    assert [s.stage for s in homotopy] == ["quasi_static", "full"] * len(starts)
-    assert [s.start for s in homotopy] == [line for line in starts for _ in ("quasi_static", "full")]
+    assert [s.stage for s in homotopy] == ["quasi_static"] * len(starts) + ["full"]
+    assert [s.start for s in homotopy[:-1]] == list(starts)
+    guess_laps = {s["line"]: s["guess_lap_time_s"] for s in st.starts}
+    assert homotopy[-1].start == min(guess_laps, key=guess_laps.get)
     for before, stage in zip(st.stages, st.stages[1:], strict=False):
         if stage.stage == Stage.OVERLAP_PENALTY:
             assert before.stage == Stage.FULL and stage.start == before.start
