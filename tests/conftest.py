@@ -29,6 +29,13 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: a real optimal-control solve (deselect with -m 'not slow')")
 
 
+def pytest_collection_modifyitems(config, items):
+    """The files with real solves first, each file's tests kept together and in order: with `make test`'s two
+    processes (one file at a time each) the long files start early and the short ones fill the end."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)
+
+
 G = 9.81
 
 
