@@ -29,6 +29,15 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: a real optimal-control solve (deselect with -m 'not slow')")
 
 
+def assert_one_line_exit_2(code: int, stderr: str, *words: str) -> str:
+    """A bad input's contract: exit code 2 and one line on stderr that holds every one of ``words``."""
+    assert code == 2, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    assert all(word in lines[0] for word in words), lines[0]
+    return lines[0]
+
+
 def pytest_collection_modifyitems(config, items):
     """The files with real solves first, each file's tests kept together and in order: with `make test`'s two
     processes (one file at a time each) the long files start early and the short ones fill the end."""

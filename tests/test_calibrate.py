@@ -16,6 +16,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import assert_one_line_exit_2
 
 from fe_strategy.data.cars import load_car
 from fe_strategy.data.track import load_track
@@ -503,10 +504,7 @@ def test_bad_input_is_one_line_exit_2_and_nothing_solved(case, fake, cli, write_
     path = write_cal(body)
     out = tmp_path / "never.h5"
     code, _, stderr = cli("calibrate", path, "--out", out)
-    assert code == 2, stderr
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1, stderr
-    assert str(path) in lines[0] and field in lines[0], lines[0]
+    assert_one_line_exit_2(code, stderr, str(path), field)
     assert fake.solves == [] and fake.builds == 0
     assert not out.exists()
 

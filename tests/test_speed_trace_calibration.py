@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_one_line_exit_2
 
 from fe_strategy.data.cars import load_car
 from fe_strategy.data.logged_lap import read_logged_lap
@@ -289,10 +290,7 @@ def test_bad_speed_trace_input_is_one_line_exit_2_and_nothing_solved(case, fake_
     path = write_file(tmp_path / "cal.toml", GOOD_FREE + make(tmp_path))
     out = tmp_path / "never.h5"
     code, _, stderr = cli("calibrate", path, "--out", out)
-    assert code == 2, stderr
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1, stderr
-    assert str(path) in lines[0] and field in lines[0], lines[0]
+    assert_one_line_exit_2(code, stderr, str(path), field)
     assert fake_problem.calls == [] and not out.exists()
 
 

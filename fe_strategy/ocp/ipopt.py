@@ -55,8 +55,8 @@ class SolverOptions:
     # (decisions.md, "Multi-start cold solves").
     cold_starts: tuple[str, ...] = ("racing_line", "centreline")
     # With k >= 1 every start runs the guess stage (quasi-static wheels) and only the k fastest of those laps
-    # go on to the 7-DOF stage; 0 runs both stages from every start (decisions.md, "Multi-start ranked by
-    # the guess stage": one refined start saves a third of a cold solve's iterations).
+    # go on to the 7-DOF stage; 0 runs both stages from every start.  Why 1: decisions.md, "Multi-start
+    # ranked by the guess stage".
     full_stage_starts: int = 1
     # With a divisor d > 1 a cold solve runs its starts on a mesh of 1/d the intervals (at least
     # coarse_min_intervals) and refines the fastest; 0, the default, solves every start on the mesh itself
