@@ -38,7 +38,7 @@ test-portable: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/fe-strategy track summary --plot-dir results/tracks
-	$(BIN)/fe-strategy solve studies/reference.toml
+	$(BIN)/fe-strategy solve studies/reference.toml --workers 2
 	$(BIN)/fe-strategy show results/reference.h5
 	$(BIN)/fe-strategy plot results/reference.h5 -o results/figures
 

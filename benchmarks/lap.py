@@ -35,7 +35,8 @@ def main() -> None:
     mesh = Mesh(degree=args.degree) if args.intervals is None else Mesh(intervals=args.intervals, degree=args.degree)
     t0 = time.perf_counter()
     problem = LapProblem(load_track(args.track), load_car(args.car), mesh)
-    # Build both NLPs of the cold chain before timing the solves (construction includes compiling).
+    # Build both NLPs of the cold chain before timing the solves.  A compile into an empty cache runs in the
+    # background, so its time is split between build_s and the first solve's wait: compare solve_s.
     problem.transcription("quasi_static")
     problem.transcription("full")
     build_s = time.perf_counter() - t0

@@ -15,7 +15,7 @@ import h5py
 import pytest
 
 from fe_strategy.study import store as results
-from fe_strategy.study.chains import CaseTask, plan_chains, solve_order
+from fe_strategy.study.chains import CaseTask, independent_runs, plan_chains, solve_order
 from fe_strategy.study.parallel import ProcessBackend, SerialBackend, WorkerLost
 from fe_strategy.study.runner import run_study
 from fe_strategy.study.warm_start import POWER_MISMATCH, case_distance, nearest_case
@@ -64,10 +64,12 @@ def test_resume_warm_starts_from_stored_solutions(fake_problem, write_study, tmp
     fake_problem.calls.clear()
     run = run_study(study, out)
     assert run.reused == ["race"]
-    # Every solve of the resumed run started warm: the stored solution seeds the chain.
-    assert len(fake_problem.calls) == 4 and all(warm is not None for _, warm in fake_problem.calls)
+    # Every solve of the resumed run at the stored case's power limit started warm: the stored solution seeds
+    # the chain; the qualifying case (another power limit) started cold.
+    assert len(fake_problem.calls) == 4
+    assert all((warm is None) == (cond.power_mode == "qualifying") for cond, warm in fake_problem.calls)
     stored = {s.case_id: s for s in run.summaries}
-    assert stored["quali"].warm_start_from == "race"
+    assert stored["quali"].warm_start_from == "" and stored["e0.7"].warm_start_from == "race"
 
 
 def test_changing_a_case_or_the_car_changes_the_hash_and_resolves(fake_problem, write_study, tmp_path):
@@ -95,16 +97,20 @@ def test_changing_a_case_or_the_car_changes_the_hash_and_resolves(fake_problem, 
     assert len(fake_problem.calls) == 5 and run.reused == []
     # --force trusts nothing old, not even as a start: the first solve is cold (a stored solution of the same
     # case would be its nearest start), and every later one starts from another case solved before it in
-    # this run, never from its own stored solution.
+    # this run, never from its own stored solution; the qualifying case, alone at its power limit, cold.
     solved = [dataclasses.asdict(c) for c, _ in fake_problem.calls]  # a start's conditions come as a dict
     starts = [w for _, w in fake_problem.calls]
     assert starts[0] is None
     for k, warm in enumerate(starts[1:], start=1):
-        assert warm is not None and warm != solved[k] and warm in solved[:k], k
+        if solved[k]["power_mode"] == "qualifying":
+            assert warm is None, k
+        else:
+            assert warm is not None and warm != solved[k] and warm in solved[:k], k
     stored = {s.case_id: s for s in run.summaries}
     order = run.solved
     assert stored[order[0]].warm_start_from == ""
-    assert all(stored[cid].warm_start_from in order[:k] for k, cid in enumerate(order) if k), order
+    assert all(stored[cid].warm_start_from in (order[:k] if cid != "quali" else [""])
+               for k, cid in enumerate(order) if k), order
 
     fake_problem.calls.clear()
     run_study(study, out, mesh_intervals=12)  # another mesh: other hashes, everything solved again
@@ -269,12 +275,12 @@ def test_problem_is_built_once_per_track_car_mesh_phases(fake_problem, write_stu
     run_study(write_study(SWEEP, name="builds"), tmp_path / "b.h5")
     assert fake_problem.builds == 1 and len(fake_problem.calls) == 5
     fake_problem.builds = 0
-    body = SWEEP + '[[cases]]\nid = "gen3"\ncar = "gen3-paper"\n[[cases]]\nid = "gen3q"\ncar = "gen3-paper"\n' \
-        'power_mode = "qualifying"\n'
+    body = SWEEP + '[[cases]]\nid = "gen3"\ncar = "gen3-paper"\n[[cases]]\nid = "gen3_e1.6"\ncar = "gen3-paper"\n' \
+        'energy_cap_kwh = 1.6\n'
     run = run_study(write_study(body, name="twocars"), tmp_path / "c.h5")
     assert fake_problem.builds == 2
     stored = {s.case_id: s for s in run.summaries}
-    assert stored["gen3q"].warm_start_from == "gen3"  # never warm-started from the other car's solutions
+    assert stored["gen3_e1.6"].warm_start_from == "gen3"  # never warm-started from the other car's solutions
     assert stored["gen3"].warm_start_from == ""
 
 
@@ -305,18 +311,22 @@ def test_warm_starts_go_to_the_nearest_solved_case(fake_problem, write_study, tm
     stored = {s.case_id: s for s in run.summaries}
     order = run.solved
     assert order[0] == "race" and stored["race"].warm_start_from == ""
-    # The rule, checked case by case against what was solved before each one.
+    # The rule, checked case by case against what was solved before each one: the nearest case, unless it
+    # has another power limit (then a cold start: the lap solve would decline it).
     for k, cid in enumerate(order[1:], start=1):
         before = [(c, {**stored[c].case_fields(), "energy_kwh": stored[c].energy_kwh,
                        "delta_t_k": stored[c].delta_t_k}) for c in order[:k]]
-        assert stored[cid].warm_start_from == nearest_case(stored[cid].case_fields(), before), cid
+        near = nearest_case(stored[cid].case_fields(), before)
+        same_power = case_distance(stored[cid].case_fields(), dict(before)[near]) < POWER_MISMATCH
+        assert stored[cid].warm_start_from == (near if same_power else ""), cid
     # Concretely: the capped qualifying case starts from the qualifying case, not from a 200 kW one with the
-    # same cap; and the sweep walks down the caps.
+    # same cap; the qualifying case itself starts cold; and the sweep walks down the caps.
     assert stored["quali_e0.6"].warm_start_from == "quali"
+    assert stored["quali"].warm_start_from == ""
     assert stored["e0.5"].warm_start_from == "e0.6"
-    # The fake saw those warm starts: each call after the first had the parent's conditions.
+    # The fake saw those starts: the two cold ones without a warm start, every other call with one.
     calls = fake_problem.calls
-    assert calls[0][1] is None and all(w is not None for _, w in calls[1:])
+    assert sum(w is None for _, w in calls) == 2 and calls[0][1] is None
 
 
 def test_plan_chains_split_the_solve_order():
@@ -328,6 +338,27 @@ def test_plan_chains_split_the_solve_order():
     assert [[t.case_id for t in c] for c in chains] == [["e1.0", "e1.2", "e1.4"], ["e1.6", "e1.8"]]
     assert len(plan_chains(tasks, [], 1)) == 5
     assert len(plan_chains(tasks, [])) == 1  # CHAIN_CASES = 5
+
+
+def test_a_chain_is_cut_where_its_rest_would_start_cold_anyway():
+    """Two power limits in one chain: the 250 kW cases start cold after the 200 kW ones (a warm start across
+    power limits is declined), so they are a run of their own; a chain of one power limit stays whole, and
+    so does one whose later case warm-starts from an earlier one."""
+    def task(cid, i, power, cap):
+        return CaseTask(cid, i, {"power_limit_kw": power, "energy_cap_kwh": cap}, None, "p")
+    mixed = [task("r1.6", 0, 200.0, 1.6), task("r1.4", 1, 200.0, 1.4), task("q1.6", 2, 250.0, 1.6),
+             task("q1.4", 3, 250.0, 1.4)]
+    runs = independent_runs(plan_chains(mixed, [])[0], [])
+    assert [[t.case_id for t in r] for r in runs] == [["r1.6", "r1.4"], ["q1.6", "q1.4"]]
+    # Each run solves as it did in the chain: same order, same starts.
+    whole = dict((t.case_id, p) for t, p in solve_order(mixed))
+    for r in runs:
+        assert all(whole[t.case_id] == p for t, p in solve_order(r))
+    one_power = [task(f"e{c}", i, 200.0, c) for i, c in enumerate([1.0, 1.2, 1.4])]
+    assert len(independent_runs(one_power, [])) == 1
+    # A second problem (another car) in the chain: nothing of its problem before it, a run of its own.
+    other = [task("a", 0, 200.0, 1.6), CaseTask("b", 1, {"power_limit_kw": 200.0, "energy_cap_kwh": 1.6}, None, "q")]
+    assert [[t.case_id for t in r] for r in independent_runs(other, [])] == [["a"], ["b"]]
 
 
 def test_workers_2_gives_the_serial_results(cli, fake_problem, write_study, tmp_path, monkeypatch):

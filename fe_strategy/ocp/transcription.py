@@ -84,14 +84,29 @@ class Transcription:
         self.n_colloc, self.n_periodic = colloc.numel(), periodic.numel()
         opts = {**base_options(options), **options.extra}
         nlp = {"x": x, "p": p_all, "f": cost, "g": g}
+        self._solver: ca.Function | None = None
+        self._library: codegen.PendingLibrary | None = None
         if options.codegen and codegen.enabled():
             # The prototype has the same options, so it generates every function IPOPT will ask for.
             proto = ca.nlpsol(f"lap_{variant}", "ipopt", nlp, opts)
-            lib = codegen.compiled_library(proto, f"fe_lap_{variant}")
-            self.solver = ca.nlpsol(f"lap_{variant}", "ipopt", str(lib), opts)
+            self._library = codegen.start_library(proto, f"fe_lap_{variant}")
+            self._opts = opts
         else:
-            self.solver = ca.nlpsol(f"lap_{variant}", "ipopt", nlp, {"expand": True, **opts})
-        self.build_s = time.perf_counter() - t0
+            self._solver = ca.nlpsol(f"lap_{variant}", "ipopt", nlp, {"expand": True, **opts})
+        self._construct_s = time.perf_counter() - t0
+
+    @property
+    def solver(self) -> ca.Function:
+        """IPOPT on this NLP; with compiled functions, made (waiting for gcc if it still runs) on first use."""
+        if self._solver is None:
+            lib = self._library.path()
+            self._solver = ca.nlpsol(f"lap_{self.variant}", "ipopt", str(lib), self._opts)
+        return self._solver
+
+    @property
+    def build_s(self) -> float:
+        """Seconds to build this NLP: its construction, and the wait for its compile once it was needed."""
+        return self._construct_s + (self._library.wait_s if self._library is not None else 0.0)
 
     def parameters(self, cond: LapConditions, overlap_penalty: float | None = None) -> np.ndarray:
         """The NLP's parameter vector: the conditions', the overlap weight, the circuit at the points."""
@@ -200,10 +215,11 @@ class Transcription:
         args = {"x0": x0, "p": self.parameters(cond, overlap_penalty), "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if duals is not None:
             args["lam_x0"], args["lam_g0"] = duals
+        solver = self.solver        # before the clock: a first solve may wait for the NLP's compile
         t0 = time.perf_counter()
-        res = self.solver(**args)
+        res = solver(**args)
         wall = time.perf_counter() - t0
-        st = self.solver.stats()
+        st = solver.stats()
         f_time = sum(float(st.get(k, 0.0) or 0.0) for k in
                      ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g", "t_wall_nlp_hess_l"))
         status = USER_STOP if STOP.requested else st.get("return_status", "unknown")

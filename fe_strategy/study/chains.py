@@ -88,7 +88,9 @@ class CaseOutcome:
 
 
 def _pick(pending: list[CaseTask], solved: list[tuple[str, str, dict]]) -> tuple[CaseTask, str | None]:
-    """The pending task nearest to a solved case of its problem, and that case; else the first, cold."""
+    """The pending task nearest to a solved case of its problem, and that case (None, a cold start, when that
+    case has another power limit: the lap solve would decline it, decisions.md "Warm starts across power
+    limits"); else the first, cold."""
     best: tuple[float, int, CaseTask, str | None] | None = None
     for pos, task in enumerate(pending):
         cands = [(cid, f) for cid, ph, f in solved if ph == task.problem_hash]
@@ -100,7 +102,7 @@ def _pick(pending: list[CaseTask], solved: list[tuple[str, str, dict]]) -> tuple
             best = (d, pos, task, parent)
     if best is None:
         return pending[0], None
-    return best[2], best[3]
+    return best[2], (best[3] if best[0] < POWER_MISMATCH else None)
 
 
 def solve_order(tasks: list[CaseTask], seeds: list[Seed] = ()) -> list[tuple[CaseTask, str | None]]:
@@ -131,6 +133,25 @@ def plan_chains(tasks: list[CaseTask], seeds: list[Seed], chain_cases: int = CHA
         chains.append(order[start:stop])
         start = stop
     return [c for c in chains if c]
+
+
+def independent_runs(chain: list[CaseTask], seeds: list[Seed]) -> list[list[CaseTask]]:
+    """``chain`` cut where the rest of it solves as it would after the cases before: every later case in the
+    same order and from the same warm start (the case after the cut starts cold in the chain too, e.g. the
+    first at another power limit).  The runs can go to different workers (the reference laps at 200 and
+    250 kW side by side) and give the chain's laps; the cut depends on the cases alone, never on the
+    number of workers."""
+    runs: list[list[CaseTask]] = []
+    planned = solve_order(chain, seeds)
+    while planned:
+        cut = next((k for k in range(1, len(planned)) if solve_order([t for t, _ in planned[k:]], seeds)
+                    == planned[k:]), None)
+        if cut is None:
+            runs.append([t for t, _ in planned])
+            break
+        runs.append([t for t, _ in planned[:cut]])
+        planned = planned[cut:]
+    return runs
 
 
 class _CtrlC:

@@ -8,13 +8,16 @@
   Ctrl-C or a crash loses at most the case being solved.
 * The LapProblem (the NLP) is built once per (track, car, mesh, phases) in each process and re-solved.
 * Warm starts: each case starts from the *nearest* case already solved (``case_distance``): the same
-  power limit first, then the smallest normalised distance in caps, SOC, temperatures and scales.  The
+  power limit first, then the smallest normalised distance in caps, SOC, temperatures and scales; a case
+  whose nearest has another power limit starts cold (the lap solve would decline that start).  The
   order of solving is chosen so that every case has a near neighbour solved before it (Prim's order on
   that distance); the first case of a chain is solved cold unless the file has a solution to start from.
 * Chains: that order is cut into chains of at most ``CHAIN_CASES`` consecutive cases; each chain starts
   cold (or from the file) and is solved by one process with its own LapProblem (``fe_strategy.study.parallel``);
   ``workers`` only says how many chains run at once.  The chains, and so every warm start, depend on the
-  cases and nothing else, so serial, ``--workers N`` and Dask runs give the same results.
+  cases and nothing else, so serial, ``--workers N`` and Dask runs give the same results.  A chain whose
+  later cases would start cold anyway (another power limit, nothing of their problem before them) is run as
+  independent runs (``independent_runs``), which workers may take side by side.
 * Boundary polish: the lap OCP has local optima, and a chain's cold start can land on another one than
   the warm chain beside it.  After the chains, each chain's first case is re-solved warm from its nearest
   case in the chain before it, and that case from the chain's first case; a re-solve that is faster by
@@ -44,6 +47,7 @@ from fe_strategy.study.chains import (
     Seed,
     default_problem_factory,
     forget_problems,
+    independent_runs,
     ok_outcome,
     plan_chains,
     plan_polish,
@@ -178,12 +182,18 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
             outcomes: dict[str, CaseOutcome] = {}
             if todo:
                 chains = plan_chains(todo, seeds, CHAIN_CASES if chain_cases is None else chain_cases)
-                jobs = [ChainJob(chain, {t.problem_hash: problems[t.problem_hash] for t in chain}, seeds, factory)
-                        for chain in chains]
+                # Each chain's independent runs are jobs of their own (side by side with --workers); the
+                # polish sees the chains as planned.
+                runs = [(c, run) for c, chain in enumerate(chains) for run in independent_runs(chain, seeds)]
+                jobs = [ChainJob(run, {t.problem_hash: problems[t.problem_hash] for t in run}, seeds, factory)
+                        for _, run in runs]
                 if backend is None:
                     backend = SerialBackend() if len(jobs) == 1 or workers == 1 else \
                         make_backend(min(workers, len(jobs)))
-                outcomes, order = _collect(backend, jobs, store, reporter)
+                outcomes, run_order = _collect(backend, jobs, store, reporter)
+                order: list[list[str]] = [[] for _ in chains]
+                for (c, _), ids in zip(runs, run_order, strict=True):
+                    order[c].extend(ids)
                 solved = [cid for ids in order for cid in ids]
                 if polish:
                     polish_jobs = plan_polish(order, outcomes, tasks, problems, factory)
