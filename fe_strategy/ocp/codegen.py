@@ -111,8 +111,3 @@ def start_library(solver: ca.Function, name: str) -> PendingLibrary:
     COMPILED.append(target)
     pending = _PENDING[target] = PendingLibrary(target, process, workdir)
     return pending
-
-
-def compiled_library(solver: ca.Function, name: str) -> Path:
-    """Path of the compiled library of ``solver``'s functions, compiling it (and waiting) if not cached."""
-    return start_library(solver, name).path()

@@ -226,7 +226,6 @@ def _ranked_multistart(problem, conditions: LapConditions, stages: list[SolveSta
     guess-stage lap (``guess_lap_time_s``) and whether it ran the 7-DOF stage (``refined``)."""
     guessed = []
     qs = problem.transcription("quasi_static")
-    problem.transcription("full")   # built now: a first compile of it runs while the guess stages solve
     for line in problem.options.cold_starts:
         x_qs, record, duals_qs = _guess_stage(problem, conditions, stages, line, qs)
         if _stops(record):
@@ -305,7 +304,6 @@ def _carried(problem, coarse_tr: Transcription, coarse_x: np.ndarray, record: So
 def _homotopy(problem, conditions: LapConditions, stages: list[SolveStage], line: str):
     """Quasi-static wheels from the quasi-steady guess along ``line``, then the 7-DOF car."""
     qs = problem.transcription("quasi_static")
-    problem.transcription("full")   # built now: a first compile of it runs while the guess stage solves
     x_qs, record, duals_qs = _guess_stage(problem, conditions, stages, line, qs)
     if _stops(record):
         return qs, x_qs, duals_qs, record
@@ -326,6 +324,7 @@ def _two_stages(problem, conditions: LapConditions, stages: list[SolveStage], li
 
 def _guess_stage(problem, conditions: LapConditions, stages: list[SolveStage], line: str, qs: Transcription):
     """The homotopy's first stage: the quasi-static-wheel NLP from the quasi-steady guess along ``line``."""
+    problem.transcription("full")   # built now: a first compile of it runs while this stage solves
     guess = quasi_static_guess(problem.track, conditions.car(problem.car), problem.s_nodes,
                                conditions.power_limit_kw, line_name=line)
     x_qs, record, duals_qs = qs.run(conditions, qs.pack(guess), Stage.QUASI_STATIC, warm=False)
