@@ -409,3 +409,16 @@ def dying_chain(job):
 def echo_chain(job):
     """A chain function that yields its job's items (parallel backend tests)."""
     yield from job
+
+
+def pid_chain(job):
+    """A chain function that yields (its worker's process id, the job) (parallel backend tests)."""
+    import os
+
+    yield (os.getpid(), job)
+
+
+def raising_chain(job):
+    """A chain function that raises outside any case after one event (parallel backend tests)."""
+    yield ("started", "x", None)
+    raise RuntimeError("broken chain")

@@ -429,7 +429,7 @@ def test_a_dead_worker_marks_its_cases_failed(fake_problem, write_study, tmp_pat
     """If a worker process dies, its unfinished cases are stored as failed and the others survive."""
 
     class DyingBackend(SerialBackend):
-        def run(self, jobs, chain_fn):
+        def run(self, jobs, chain_fn, affinity=None):
             for index, job in enumerate(jobs):
                 if index == 1:
                     yield index, WorkerLost("worker process died (exit code -9)")

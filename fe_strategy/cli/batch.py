@@ -95,7 +95,8 @@ def batch(
                                      "(e.g. studies/paper/)."),
     out_dir: Path = typer.Option(DEFAULT_OUT_DIR, "--out-dir", metavar="DIR",
                                  help="Results files, report.md and figures/ (default results/paper)."),
-    workers: str = typer.Option("1", "--workers", metavar="N", help="Local worker processes per study."),
+    workers: str = typer.Option("1", "--workers", metavar="N",
+                                help="Local worker processes (one pool for the whole batch)."),
     mesh_intervals: str = typer.Option(None, "--mesh-intervals", metavar="K",
                                        help="Override every study's mesh intervals (quick runs; results, report "
                                        "and figures then end in _k<K>)."),

@@ -67,6 +67,10 @@ class SolverOptions:
     # near there (decisions.md, "Coarse-to-fine cold solves").
     refine_mu_init: float = 1e-3
     refine_bound_push: float = 1e-4
+    # IPOPT's objective scaling in the guess stage (quasi-static wheels).  1: unscaled, the default, since
+    # 100 cut the cold iterations on Marrakesh but not over the shipped circuits (decisions.md, "Cold guess
+    # stage: objective scaling").
+    guess_objective_scaling: float = 1.0
     codegen: bool = True          # compiled NLP functions (cached on disk); False: CasADi's VM
     extra: dict = field(default_factory=dict)
 
@@ -89,9 +93,11 @@ def base_options(options: SolverOptions) -> dict:
     }
 
 
-def start_options(options: SolverOptions, start: str) -> dict:
+def start_options(options: SolverOptions, start: str, variant: str = "full") -> dict:
     """The options of a cold (or primal) start, of a primal-dual warm start from a solution, or of a
-    primal start from a coarser mesh's optimum (refine)."""
+    primal start from a coarser mesh's optimum (refine), for the NLP of model ``variant``."""
+    if variant == "quasi_static" and start in ("cold", "refine"):
+        return {**start_options(options, start), "ipopt.obj_scaling_factor": options.guess_objective_scaling}
     if start == "warm":
         return {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": options.warm_mu_init,
                 "ipopt.warm_start_bound_push": options.warm_bound_push,
@@ -108,9 +114,10 @@ def start_options(options: SolverOptions, start: str) -> dict:
     raise ValueError(f"start {start!r}; allowed: cold, warm, refine")
 
 
-def with_start(options: SolverOptions, start: str) -> SolverOptions:
-    """A copy of ``options`` whose ``extra`` holds the start's options (the user's extra win)."""
-    return replace(options, extra={**start_options(options, start), **options.extra})
+def with_start(options: SolverOptions, start: str, variant: str = "full") -> SolverOptions:
+    """A copy of ``options`` whose ``extra`` holds the start's options for ``variant``'s NLP (the user's
+    extra win)."""
+    return replace(options, extra={**start_options(options, start, variant), **options.extra})
 
 
 _FAILED = {

@@ -95,7 +95,7 @@ class LapProblem:
         start, built once per (variant, start) and reused for every later solve."""
         key = (variant, start)
         if key not in self._transcriptions:
-            self._transcriptions[key] = Transcription(self, variant, with_start(self.options, start))
+            self._transcriptions[key] = Transcription(self, variant, with_start(self.options, start, variant))
             self.builds += 1
         return self._transcriptions[key]
 

@@ -256,6 +256,11 @@ def build_surrogate(race_path: str | Path, out: str | Path | None = None, *, wor
         backend = owned = DaskBackend(scheduler)
         backend.connect()
         workers = backend.workers
+    elif backend is None and workers > 1:
+        from fe_strategy.study.parallel import ProcessBackend
+
+        # One pool for both grids: its workers keep the NLPs the uncapped laps built for the capped ones.
+        backend = owned = ProcessBackend(workers)
     t_amb = spec.race.t_ambient_c
     base = {"t_ambient_c": t_amb, "soc0": spec.race.soc_start, "t_batt0_c": spec.t_batt_start_c}
     run_options = {"force": force, "workers": workers, "problem_factory": problem_factory, "reporter": reporter,

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from fe_strategy.errors import OptionError, UserError
+from fe_strategy.study.parallel import make_backend
 from fe_strategy.study.runner import Reporter, StudyRun, run_study
 from fe_strategy.study.spec import ResolvedStudy, expand_cases, load_study, resolve_study
 
@@ -216,12 +217,15 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
     reporter = reporter or BatchReporter()
     batch = BatchRun(Path(directory), out_dir, [], mesh_intervals, workers)
     reporter.batch_begin([s for _, s in loaded], outs)
+    # One pool of workers for the whole batch: a worker keeps the NLPs it built for the next study's cases
+    # of the same car, track and mesh.
+    backend = make_backend(workers) if workers > 1 else None
     try:
         for (path, study), out in zip(loaded, outs, strict=True):
             result = StudyResult(path, study, out)
             t0 = time.perf_counter()
             result.run = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
-                                   reporter=_StudyReporter(reporter, study))
+                                   reporter=_StudyReporter(reporter, study), backend=backend)
             if after_study is not None:
                 after_study(result)
             result.wall_s = time.perf_counter() - t0
@@ -231,5 +235,7 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
         if after_batch is not None:
             after_batch(batch)
     finally:
+        if backend is not None:
+            backend.close()
         reporter.batch_end(batch)
     return batch

@@ -4,7 +4,8 @@ The study runner hands a backend a list of *jobs* (one chain of cases each) and 
 ``chain_fn(job) -> iterator of events``.  The backend runs every job and yields ``(job index, event)``
 as the events arrive, in whatever order the workers produce them; only the caller (the parent process)
 writes the results file.  A job whose worker dies yields ``(job index, WorkerLost(message))`` once and
-no more events.
+no more events.  ``ProcessBackend`` keeps its workers (and the NLPs they built) from job to job and run to
+run until ``close()``.
 
 ``DaskBackend`` (``fe-strategy sweep --scheduler tcp://HOST:PORT``) implements the same ``Backend.run``
 on a Dask distributed cluster: one task per job, its events streamed back through a ``distributed.Queue``
@@ -22,7 +23,7 @@ import signal
 import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from fe_strategy.errors import OptionError
@@ -46,8 +47,13 @@ class Backend(ABC):
     workers: int = 1
 
     @abstractmethod
-    def run(self, jobs: Sequence[Any], chain_fn: Callable[[Any], Iterator[Any]]) -> Iterator[tuple[int, Any]]:
-        """Run ``chain_fn(job)`` for every job; yield (job index, event) as events arrive."""
+    def run(self, jobs: Sequence[Any], chain_fn: Callable[[Any], Iterator[Any]],
+            affinity: Callable[[Any], set] | None = None) -> Iterator[tuple[int, Any]]:
+        """Run ``chain_fn(job)`` for every job; yield (job index, event) as events arrive.  ``affinity(job)``:
+        the problems a job builds, for a backend that keeps them built between jobs."""
+
+    def close(self) -> None:  # noqa: B027 -- a no-op by design: most backends hold nothing
+        """Release the backend's workers (a no-op where it has none)."""
 
 
 class SerialBackend(Backend):
@@ -55,75 +61,154 @@ class SerialBackend(Backend):
 
     workers = 1
 
-    def run(self, jobs, chain_fn):
+    def run(self, jobs, chain_fn, affinity=None):
         for index, job in enumerate(jobs):
             for event in chain_fn(job):
                 yield index, event
 
 
-def _worker_main(chain_fn, job, index: int, out) -> None:
+def _worker_main(inbox, out) -> None:
+    """A pool worker: runs the jobs it is handed, one at a time, until it gets None.  The LapProblems its
+    chains build stay in this process (``chains._PROBLEMS``), so a later job of the same problem re-solves
+    them instead of building them again."""
     # The parent owns Ctrl-C: it stops the workers itself, so a worker must not die half-way through a put.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        for event in chain_fn(job):
-            out.put((index, "event", event))
-        out.put((index, "done", None))
-    except BaseException as exc:  # report anything, so the parent marks this chain's cases failed
-        out.put((index, "error", f"worker process {os.getpid()} stopped: {type(exc).__name__}: {exc}"))
+    while True:
+        item = inbox.get()
+        if item is None:
+            return
+        run_id, index, chain_fn, job = item
+        try:
+            for event in chain_fn(job):
+                out.put((run_id, index, "event", event))
+        except BaseException as exc:  # report anything, so the parent marks this chain's cases failed
+            out.put((run_id, index, "error", f"worker process {os.getpid()} stopped: {type(exc).__name__}: {exc}"))
+            return                    # and take no more jobs: a fresh process takes the next one
+        out.put((run_id, index, "done", None))
+
+
+@dataclass
+class _Worker:
+    process: Any
+    inbox: Any
+    keys: set = field(default_factory=set)     # affinity keys of the jobs it has run
 
 
 class ProcessBackend(Backend):
-    """N local processes (spawned: no state inherited by fork, the same on every platform); each runs one
-    chain at a time and builds its own LapProblem."""
+    """A pool of N local processes (spawned: no state inherited by fork, the same on every platform).  Each
+    runs one chain at a time; the pool lives until ``close()``, across ``run`` calls, so a worker builds a
+    LapProblem once and re-solves it in every later job of that problem (a job goes to a worker that has
+    built its problems when one is free: ``affinity``).  A worker that dies, or raises outside a case, is
+    replaced by a fresh process for the next job."""
 
     def __init__(self, workers: int):
         if workers < 1:
             raise ValueError("workers must be >= 1")
         self.workers = int(workers)
+        self._ctx = mp.get_context("spawn")
+        self._events = None
+        self._pool: list[_Worker] = []
+        self._runs = 0
+        self.spawned = 0             # worker processes started over the pool's life
 
-    def run(self, jobs, chain_fn):
-        ctx = mp.get_context("spawn")
-        events = ctx.Queue()
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _spawn(self) -> _Worker:
+        inbox = self._ctx.Queue()
+        proc = self._ctx.Process(target=_worker_main, args=(inbox, self._events), daemon=True,
+                                 name=f"fe-strategy-worker-{self.spawned}")
+        proc.start()
+        self.spawned += 1
+        worker = _Worker(proc, inbox)
+        self._pool.append(worker)
+        return worker
+
+    def _retire(self, worker: _Worker) -> None:
+        if worker in self._pool:
+            self._pool.remove(worker)
+        if worker.process.is_alive():
+            worker.process.terminate()
+        worker.process.join(timeout=10)
+
+    def _hand_out(self, pending: list, busy: dict, run_id: int, chain_fn, affinity) -> None:
+        """Give pending jobs to idle workers (a job whose problems a worker has built goes there first),
+        then to new ones, up to ``workers`` at once."""
+        for worker in list(self._pool):
+            if not worker.process.is_alive() and worker not in busy.values():
+                self._retire(worker)        # died while idle
+        idle = [w for w in self._pool if w not in busy.values()]
+        while pending and len(busy) < self.workers:
+            worker = idle.pop(0) if idle else self._spawn()
+            pick = next((k for k, (_, job) in enumerate(pending)
+                         if affinity is not None and affinity(job) <= worker.keys), 0)
+            index, job = pending.pop(pick)
+            if affinity is not None:
+                worker.keys |= affinity(job)
+            worker.inbox.put((run_id, index, chain_fn, job))
+            busy[index] = worker
+
+    def run(self, jobs, chain_fn, affinity=None):
+        """``affinity(job)``: a set of keys (problem hashes) a worker keeps built once it has run the job."""
+        if self._events is None:
+            self._events = self._ctx.Queue()
+        self._runs += 1
+        run_id = self._runs
         pending = list(enumerate(jobs))
-        running: dict[int, Any] = {}
+        busy: dict[int, _Worker] = {}
+        finished = False
         try:
-            while pending or running:
-                while pending and len(running) < self.workers:
-                    index, job = pending.pop(0)
-                    proc = ctx.Process(target=_worker_main, args=(chain_fn, job, index, events), daemon=True,
-                                       name=f"fe-strategy-worker-{index}")
-                    proc.start()
-                    running[index] = proc
+            while pending or busy:
+                self._hand_out(pending, busy, run_id, chain_fn, affinity)
                 try:
-                    messages = [events.get(timeout=POLL_S)]
+                    messages = [self._events.get(timeout=POLL_S)]
                 except queue_mod.Empty:
                     messages = []
-                    dead = [i for i, p in running.items() if not p.is_alive()]
+                    dead = [i for i, w in busy.items() if not w.process.is_alive()]
                     if dead:
                         # A worker that exited normally has flushed its last messages into the pipe first.
-                        messages = _drain(events)
-                        seen_end = {m[0] for m in messages if m[1] in ("done", "error")}
+                        messages = _drain(self._events)
+                        seen_end = {m[1] for m in messages if m[0] == run_id and m[2] in ("done", "error")}
                         for i in dead:
                             if i not in seen_end:
-                                code = running[i].exitcode
-                                messages.append((i, "error", f"worker process died (exit code {code})"))
-                for index, kind, payload in messages:
+                                code = busy[i].process.exitcode
+                                messages.append((run_id, i, "error", f"worker process died (exit code {code})"))
+                for rid, index, kind, payload in messages:
+                    if rid != run_id:
+                        continue            # left over from an earlier run
                     if kind == "event":
                         yield index, payload
                         continue
-                    proc = running.pop(index, None)
-                    if proc is not None:
-                        proc.join(timeout=10)
+                    worker = busy.pop(index, None)
                     if kind == "error":
+                        if worker is not None:
+                            self._retire(worker)
                         yield index, WorkerLost(str(payload))
+            finished = True
         finally:
-            for proc in running.values():
-                if proc.is_alive():
-                    proc.terminate()
-            for proc in running.values():
-                proc.join(timeout=10)
-            events.close()
-            events.join_thread()
+            if not finished:
+                # Stopped early (Ctrl-C, or the caller stopped reading): the busy workers are mid-chain.
+                self.close()
+
+    def close(self) -> None:
+        """Stop every worker (idle ones finish at once; any still running is terminated)."""
+        for worker in self._pool:
+            if worker.process.is_alive():
+                try:
+                    worker.inbox.put(None)
+                except (OSError, ValueError):
+                    pass
+        for worker in self._pool:
+            worker.process.join(timeout=2)
+        for worker in list(self._pool):
+            self._retire(worker)
+        if self._events is not None:
+            self._events.close()
+            self._events.join_thread()
+            self._events = None
 
 
 def _drain(q) -> list:
@@ -214,7 +299,7 @@ class DaskBackend(Backend):
             self._client.close()
             self._client = None
 
-    def run(self, jobs, chain_fn):
+    def run(self, jobs, chain_fn, affinity=None):
         from distributed import Queue
 
         client = self.connect()

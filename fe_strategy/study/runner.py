@@ -13,9 +13,10 @@
   order of solving is chosen so that every case has a near neighbour solved before it (Prim's order on
   that distance); the first case of a chain is solved cold unless the file has a solution to start from.
 * Chains: that order is cut into chains of at most ``CHAIN_CASES`` consecutive cases; each chain starts
-  cold (or from the file) and is solved by one process with its own LapProblem (``fe_strategy.study.parallel``);
-  ``workers`` only says how many chains run at once.  The chains, and so every warm start, depend on the
-  cases and nothing else, so serial, ``--workers N`` and Dask runs give the same results.  A chain whose
+  cold (or from the file) and is solved by one process, which may have built its LapProblem for an earlier
+  job (``fe_strategy.study.parallel``: a pool of workers); ``workers`` only says how many chains run at
+  once.  The chains, and so every warm start, depend on the cases and nothing else, so serial,
+  ``--workers N`` and Dask runs give the same results.  A chain whose
   later cases would start cold anyway (another power limit, nothing of their problem before them) is run as
   independent runs (``independent_runs``), which workers may take side by side.
 * Boundary polish: the lap OCP has local optima, and a chain's cold start can land on another one than
@@ -177,6 +178,7 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
     solved: list[str] = []
     polished: list[str] = []
     included: list[str] = []
+    owned = None        # a backend made here is closed here; one passed in belongs to the caller
     try:
         with watch_ctrl_c():
             outcomes: dict[str, CaseOutcome] = {}
@@ -188,7 +190,7 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
                 jobs = [ChainJob(run, {t.problem_hash: problems[t.problem_hash] for t in run}, seeds, factory)
                         for _, run in runs]
                 if backend is None:
-                    backend = SerialBackend() if len(jobs) == 1 or workers == 1 else \
+                    backend = owned = SerialBackend() if len(jobs) == 1 or workers == 1 else \
                         make_backend(min(workers, len(jobs)))
                 outcomes, run_order = _collect(backend, jobs, store, reporter)
                 order: list[list[str]] = [[] for _ in chains]
@@ -205,6 +207,8 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
                 included = _enforce_inclusion(backend or SerialBackend(), best, store, tasks, problems, factory,
                                               reporter)
     finally:
+        if owned is not None:
+            owned.close()
         reporter.end()
     summaries = results.read_summaries(out, [c.case_id for c in study.cases])
     return StudyRun(out, study, summaries, solved, reused, other, polished, included)
@@ -214,6 +218,12 @@ def _finish(events):
     close = getattr(events, "close", None)
     if close is not None:
         close()  # a process backend stops its workers
+
+
+def problems_of(job: ChainJob | PolishJob) -> set:
+    """The LapProblems a job builds in its worker (``chains._problem``'s keys): a worker that has run it can
+    re-solve them in a later job without building them again."""
+    return {(job.factory, ph) for ph in job.problems}
 
 
 def _collect(backend: Backend, jobs: list[ChainJob], store: _Store,
@@ -229,7 +239,7 @@ def _collect(backend: Backend, jobs: list[ChainJob], store: _Store,
         order[job_index].append(outcome.case_id)
         reporter.case_finished(results.read_summary(store.out, outcome.case_id))
 
-    events = backend.run(jobs, run_chain)
+    events = backend.run(jobs, run_chain, affinity=problems_of)
     try:
         for job_index, event in events:
             if isinstance(event, WorkerLost):
@@ -256,7 +266,7 @@ def _collect_polish(backend: Backend, jobs: list[PolishJob], best: dict[str, tup
     case replaces it (so the result does not depend on the order the jobs finish in) and is recorded on
     the case.  ``best`` (case id -> (lap time, solution)) is updated.  Returns the replaced ids."""
     replaced: list[str] = []
-    events = backend.run(jobs, run_polish)
+    events = backend.run(jobs, run_polish, affinity=problems_of)
     kinds = {(job.tasks[0].case_id, job.start_id): job.kind for job in jobs}
     try:
         for _, event in events:
