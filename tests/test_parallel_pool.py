@@ -4,7 +4,7 @@ ran its problems before; a worker that dies or raises is replaced, and a run sto
 
 from __future__ import annotations
 
-from conftest import dying_chain, pid_chain, raising_chain
+from conftest import dying_chain, echo_chain, pid_chain, raising_chain
 
 from fe_strategy.study.parallel import ProcessBackend, WorkerLost
 
@@ -57,3 +57,22 @@ def test_a_run_stopped_early_leaves_no_worker_running():
     assert sorted(_pids(backend.run(["d"], pid_chain))) == [0]
     backend.close()
     assert not backend._pool
+
+
+def _echo_or_die(job):
+    return dying_chain(job) if job is None else echo_chain(job)
+
+
+def test_workers_dying_beside_others_do_not_block_them():
+    """A worker killed in the middle of sending spoils only its own pipe: the other workers' events all arrive
+    (with one queue shared by the workers, a killed writer could leave its lock held and block them)."""
+    jobs = [None if i % 2 else [f"e{i}-{k}" for k in range(50)] for i in range(8)]
+    with ProcessBackend(2) as backend:
+        by_job = {}
+        for index, event in backend.run(jobs, _echo_or_die):
+            by_job.setdefault(index, []).append(event)
+    for i, job in enumerate(jobs):
+        if job is None:
+            assert isinstance(by_job[i][-1], WorkerLost)
+        else:
+            assert by_job[i] == job

@@ -16,9 +16,9 @@ the workers need fe_strategy installed (the ``cluster`` extra: dask and distribu
 from __future__ import annotations
 
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import os
 import pickle
-import queue as queue_mod
 import signal
 import uuid
 from abc import ABC, abstractmethod
@@ -67,30 +67,38 @@ class SerialBackend(Backend):
                 yield index, event
 
 
-def _worker_main(inbox, out) -> None:
-    """A pool worker: runs the jobs it is handed, one at a time, until it gets None.  The LapProblems its
-    chains build stay in this process (``chains._PROBLEMS``), so a later job of the same problem re-solves
-    them instead of building them again."""
-    # The parent owns Ctrl-C: it stops the workers itself, so a worker must not die half-way through a put.
+def _worker_main(jobs, events) -> None:
+    """A pool worker: runs the jobs it receives on ``jobs``, one at a time, until it gets None, and sends
+    their events on ``events``.  The LapProblems its chains build stay in this process
+    (``chains._PROBLEMS``), so a later job of the same problem re-solves them instead of building them again."""
+    # The parent owns Ctrl-C: it stops the workers itself, so a worker must not die half-way through a send.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     while True:
-        item = inbox.get()
+        try:
+            item = jobs.recv()
+        except EOFError:             # the parent has gone
+            return
         if item is None:
             return
-        run_id, index, chain_fn, job = item
+        index, chain_fn, job = item
         try:
             for event in chain_fn(job):
-                out.put((run_id, index, "event", event))
+                events.send((index, "event", event))
         except BaseException as exc:  # report anything, so the parent marks this chain's cases failed
-            out.put((run_id, index, "error", f"worker process {os.getpid()} stopped: {type(exc).__name__}: {exc}"))
+            events.send((index, "error", f"worker process {os.getpid()} stopped: {type(exc).__name__}: {exc}"))
             return                    # and take no more jobs: a fresh process takes the next one
-        out.put((run_id, index, "done", None))
+        events.send((index, "done", None))
 
 
-@dataclass
+@dataclass(eq=False)
 class _Worker:
+    """A worker process and the parent's ends of its two pipes.  A pipe of its own, written by it alone:
+    a worker killed in the middle of a send spoils only its own pipe, never another's (a queue shared by
+    the workers has a lock that a killed writer can leave held, and then every other worker blocks)."""
+
     process: Any
-    inbox: Any
+    jobs: Any                                  # the parent sends (job index, chain_fn, job) or None
+    events: Any                                # the parent receives (job index, kind, payload)
     keys: set = field(default_factory=set)     # affinity keys of the jobs it has run
 
 
@@ -106,9 +114,7 @@ class ProcessBackend(Backend):
             raise ValueError("workers must be >= 1")
         self.workers = int(workers)
         self._ctx = mp.get_context("spawn")
-        self._events = None
         self._pool: list[_Worker] = []
-        self._runs = 0
         self.spawned = 0             # worker processes started over the pool's life
 
     def __enter__(self):
@@ -118,12 +124,16 @@ class ProcessBackend(Backend):
         self.close()
 
     def _spawn(self) -> _Worker:
-        inbox = self._ctx.Queue()
-        proc = self._ctx.Process(target=_worker_main, args=(inbox, self._events), daemon=True,
+        jobs_out, jobs_in = self._ctx.Pipe(duplex=False)
+        events_out, events_in = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(target=_worker_main, args=(jobs_out, events_in), daemon=True,
                                  name=f"fe-strategy-worker-{self.spawned}")
         proc.start()
+        # The child's ends are closed here, so a dead child reads as end-of-file on its events pipe.
+        jobs_out.close()
+        events_in.close()
         self.spawned += 1
-        worker = _Worker(proc, inbox)
+        worker = _Worker(proc, jobs_in, events_out)
         self._pool.append(worker)
         return worker
 
@@ -133,91 +143,82 @@ class ProcessBackend(Backend):
         if worker.process.is_alive():
             worker.process.terminate()
         worker.process.join(timeout=10)
+        worker.jobs.close()
+        worker.events.close()
 
-    def _hand_out(self, pending: list, busy: dict, run_id: int, chain_fn, affinity) -> None:
+    def _hand_out(self, pending: list, busy: dict, chain_fn, affinity) -> None:
         """Give pending jobs to idle workers (a job whose problems a worker has built goes there first),
         then to new ones, up to ``workers`` at once."""
-        for worker in list(self._pool):
-            if not worker.process.is_alive() and worker not in busy.values():
-                self._retire(worker)        # died while idle
-        idle = [w for w in self._pool if w not in busy.values()]
         while pending and len(busy) < self.workers:
-            worker = idle.pop(0) if idle else self._spawn()
+            idle = [w for w in self._pool if w not in busy.values()]
+            worker = idle[0] if idle else self._spawn()
             pick = next((k for k, (_, job) in enumerate(pending)
                          if affinity is not None and affinity(job) <= worker.keys), 0)
-            index, job = pending.pop(pick)
+            index, job = pending[pick]
+            try:
+                worker.jobs.send((index, chain_fn, job))
+            except OSError:                 # it died while idle: a fresh one takes the job
+                self._retire(worker)
+                continue
+            pending.pop(pick)
             if affinity is not None:
                 worker.keys |= affinity(job)
-            worker.inbox.put((run_id, index, chain_fn, job))
             busy[index] = worker
+
+    @staticmethod
+    def _received(worker: _Worker) -> list:
+        """The messages waiting on a worker's pipe (none more once it reads as closed)."""
+        out = []
+        try:
+            while worker.events.poll():
+                out.append(worker.events.recv())
+        except (EOFError, OSError):
+            pass
+        return out
 
     def run(self, jobs, chain_fn, affinity=None):
         """``affinity(job)``: a set of keys (problem hashes) a worker keeps built once it has run the job."""
-        if self._events is None:
-            self._events = self._ctx.Queue()
-        self._runs += 1
-        run_id = self._runs
         pending = list(enumerate(jobs))
         busy: dict[int, _Worker] = {}
         finished = False
         try:
             while pending or busy:
-                self._hand_out(pending, busy, run_id, chain_fn, affinity)
-                try:
-                    messages = [self._events.get(timeout=POLL_S)]
-                except queue_mod.Empty:
-                    messages = []
-                    dead = [i for i, w in busy.items() if not w.process.is_alive()]
-                    if dead:
-                        # A worker that exited normally has flushed its last messages into the pipe first.
-                        messages = _drain(self._events)
-                        seen_end = {m[1] for m in messages if m[0] == run_id and m[2] in ("done", "error")}
-                        for i in dead:
-                            if i not in seen_end:
-                                code = busy[i].process.exitcode
-                                messages.append((run_id, i, "error", f"worker process died (exit code {code})"))
-                for rid, index, kind, payload in messages:
-                    if rid != run_id:
-                        continue            # left over from an earlier run
-                    if kind == "event":
-                        yield index, payload
-                        continue
-                    worker = busy.pop(index, None)
-                    if kind == "error":
-                        if worker is not None:
+                self._hand_out(pending, busy, chain_fn, affinity)
+                waiting = [w.events for w in busy.values()] + [w.process.sentinel for w in busy.values()]
+                mp_connection.wait(waiting, timeout=POLL_S)
+                for index, worker in list(busy.items()):
+                    for job_index, kind, payload in self._received(worker):
+                        if kind == "event":
+                            yield job_index, payload
+                            continue
+                        busy.pop(job_index, None)
+                        if kind == "error":
                             self._retire(worker)
-                        yield index, WorkerLost(str(payload))
+                            yield job_index, WorkerLost(str(payload))
+                    if index in busy and not worker.process.is_alive():
+                        # Dead with its pipe read to the end, and no word that the job ended.
+                        busy.pop(index)
+                        code = worker.process.exitcode
+                        self._retire(worker)
+                        yield index, WorkerLost(f"worker process died (exit code {code})")
             finished = True
         finally:
             if not finished:
                 # Stopped early (Ctrl-C, or the caller stopped reading): the busy workers are mid-chain.
-                self.close()
+                for worker in list(self._pool):
+                    self._retire(worker)
 
     def close(self) -> None:
-        """Stop every worker (idle ones finish at once; any still running is terminated)."""
+        """Stop every worker: each idle one is told to finish, one that does not within 2 s is terminated."""
         for worker in self._pool:
-            if worker.process.is_alive():
-                try:
-                    worker.inbox.put(None)
-                except (OSError, ValueError):
-                    pass
+            try:
+                worker.jobs.send(None)
+            except OSError:
+                pass
         for worker in self._pool:
             worker.process.join(timeout=2)
         for worker in list(self._pool):
             self._retire(worker)
-        if self._events is not None:
-            self._events.close()
-            self._events.join_thread()
-            self._events = None
-
-
-def _drain(q) -> list:
-    out = []
-    while True:
-        try:
-            out.append(q.get(timeout=0.05))
-        except queue_mod.Empty:
-            return out
 
 
 def make_backend(workers: int, scheduler: str | None = None) -> Backend:
