@@ -157,9 +157,11 @@ class ProcessBackend(Backend):
             index, job = pending[pick]
             try:
                 worker.jobs.send((index, chain_fn, job))
-            except OSError:                 # it died while idle: a fresh one takes the job
-                self._retire(worker)
-                continue
+            except OSError:
+                if idle:                    # it died while idle: another takes the job
+                    self._retire(worker)
+                    continue
+                # A new process that died at once: the run reports the job lost, with the exit code.
             pending.pop(pick)
             if affinity is not None:
                 worker.keys |= affinity(job)
