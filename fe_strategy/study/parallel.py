@@ -189,6 +189,8 @@ class ProcessBackend(Backend):
                 waiting = [w.events for w in busy.values()] + [w.process.sentinel for w in busy.values()]
                 mp_connection.wait(waiting, timeout=POLL_S)
                 for index, worker in list(busy.items()):
+                    # Alive or not before reading: whatever a dead worker sent is in its pipe by now.
+                    alive = worker.process.is_alive()
                     for job_index, kind, payload in self._received(worker):
                         if kind == "event":
                             yield job_index, payload
@@ -197,7 +199,7 @@ class ProcessBackend(Backend):
                         if kind == "error":
                             self._retire(worker)
                             yield job_index, WorkerLost(str(payload))
-                    if index in busy and not worker.process.is_alive():
+                    if index in busy and not alive:
                         # Dead with its pipe read to the end, and no word that the job ended.
                         busy.pop(index)
                         code = worker.process.exitcode

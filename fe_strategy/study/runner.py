@@ -16,9 +16,9 @@
   cold (or from the file) and is solved by one process, which may have built its LapProblem for an earlier
   job (``fe_strategy.study.parallel``: a pool of workers); ``workers`` only says how many chains run at
   once.  The chains, and so every warm start, depend on the cases and nothing else, so serial,
-  ``--workers N`` and Dask runs give the same results.  A chain whose
-  later cases would start cold anyway (another power limit, nothing of their problem before them) is run as
-  independent runs (``independent_runs``), which workers may take side by side.
+  ``--workers N`` and Dask runs give the same results.  A chain whose later cases would start cold anyway
+  (another power limit, nothing of their problem before them) is run as independent runs
+  (``independent_runs``), which workers may take side by side.
 * Boundary polish: the lap OCP has local optima, and a chain's cold start can land on another one than
   the warm chain beside it.  After the chains, each chain's first case is re-solved warm from its nearest
   case in the chain before it, and that case from the chain's first case; a re-solve that is faster by
@@ -217,7 +217,7 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
 def _finish(events):
     close = getattr(events, "close", None)
     if close is not None:
-        close()  # a process backend stops its workers
+        close()  # a run stopped before its end stops its workers (a finished one leaves the pool as it is)
 
 
 def problems_of(job: ChainJob | PolishJob) -> set:
