@@ -16,6 +16,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import signal
+import subprocess
+import sys
+import threading
 
 import numpy as np
 import pytest
@@ -422,3 +426,40 @@ def raising_chain(job):
     """A chain function that raises outside any case after one event (parallel backend tests)."""
     yield ("started", "x", None)
     raise RuntimeError("broken chain")
+
+
+def gated_chain(job):
+    """A chain function that yields ("waiting", name), waits until the file ``gate`` exists, then appends
+    ``name`` to the file ``log`` (the order in which a pool ran its jobs) and yields it (parallel backend
+    tests)."""
+    import time
+    from pathlib import Path
+
+    name, gate, log = job
+    yield ("waiting", name)
+    while gate is not None and not Path(gate).exists():
+        time.sleep(0.01)
+    with open(log, "a") as f:
+        f.write(name + "\n")
+    yield name
+
+
+def terminate_after_first_case(code: str, args, cwd, timeout_s: float = 600.0):
+    """Run ``python -c code args...``; send SIGTERM (what a scheduler or CI sends at its time limit) once
+    stderr reports the first finished case.  Returns (exit code, stdout, stderr, whether it was sent)."""
+    proc = subprocess.Popen([sys.executable, "-c", code, *map(str, args)], cwd=cwd, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    watchdog = threading.Timer(timeout_s, proc.kill)  # a run that hangs fails the test rather than hanging it
+    watchdog.start()
+    sent, head = False, []
+    try:
+        for line in proc.stderr:
+            head.append(line)
+            if " optimal: lap " in line:  # the reporter's line for a finished case
+                proc.send_signal(signal.SIGTERM)
+                sent = True
+                break
+        out, err = proc.communicate()
+    finally:
+        watchdog.cancel()
+    return proc.returncode, out, "".join(head) + err, sent

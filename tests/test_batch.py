@@ -295,6 +295,85 @@ def test_the_study_layer_batch_only_solves(tmp_path, scaled):
     assert not list(out.glob("*.md")) and not list(out.glob("figures*"))
 
 
+class ChainFake(ScaledFake):
+    """ScaledFake whose laps record their chain (a cold start and each warm step land a little slower), so
+    results that match come from the same chains and warm starts."""
+
+    local_optima = True
+
+
+def test_studies_side_by_side_store_what_one_after_another_stores(paper_copy, tmp_path, scaled, monkeypatch):
+    """With --workers 2 the batch runs its studies side by side on one pool (a thread each): every case is
+    solved from the same start as in the batch run one study after another, so the stored results are
+    the same; the report's hooks still run in study order, each after its own study's solves."""
+    monkeypatch.setattr(ChainFake, "calls", [])
+    folder = tmp_path / "three"
+    folder.mkdir()
+    for name in ("sec4.1_references.toml", "sec4.2_energy_sweep.toml", "sec4.3.3_resistance.toml"):
+        shutil.copy(paper_copy / name, folder)
+    stored = {}
+    for workers in (1, 2):
+        hooks = []
+        out = tmp_path / f"out{workers}"
+        batch = run_batch(folder, out, mesh_intervals=K, workers=workers, problem_factory=ChainFake,
+                          after_study=lambda r, hooks=hooks: hooks.append((r.name, len(r.solved))))
+        assert batch.exit_code == 0
+        assert hooks == [("sec4.1_references", 2), ("sec4.2_energy_sweep", 13), ("sec4.3.3_resistance", 3)]
+        stored[workers] = {(f.name, s.case_id): (s.status, s.lap_time_s, s.energy_kwh, s.warm_start_from)
+                           for f in sorted(out.glob("*.h5")) for s in results.read_summaries(f)}
+    assert len(stored[1]) == 18 and stored[2] == stored[1]
+    # The fake records its chain in its laps: a cold start is slower than the warm chain's neighbours.
+    assert len({lap for _, lap, _, _ in stored[1].values()}) > 10
+
+
+# A fake whose worker processes solve their first case at once and then "run in IPOPT" for minutes: a
+# module of its own, so that the batch's spawned workers can import it.
+SLOW_WORKER_FAKE = """
+import os, time
+import conftest
+
+class SlowWorkerFake(conftest.FakeLapProblem):
+    def solve(self, conditions, warm_start=None, cold_fallback=True, any_power_limit=False):
+        if type(self).calls:
+            time.sleep(300)
+        return super().solve(conditions, warm_start, cold_fallback, any_power_limit)
+"""
+SLOW_BATCH = """
+import sys
+sys.path[:0] = [{tests!r}, {fakes!r}]
+import slow_worker_fake
+import fe_strategy.study.runner as runner
+runner.PROBLEM_FACTORY = slow_worker_fake.SlowWorkerFake
+from fe_strategy.cli import main
+main()
+"""
+
+
+def test_sigterm_stops_studies_side_by_side(paper_copy, tmp_path):
+    """SIGTERM (or Ctrl-C) while the studies run side by side: every study's thread and every worker stop,
+    the cases finished so far are stored, and the batch says so and exits 130, without a traceback."""
+    from conftest import terminate_after_first_case
+
+    fakes = tmp_path / "fakes"
+    fakes.mkdir()
+    (fakes / "slow_worker_fake.py").write_text(SLOW_WORKER_FAKE)
+    folder = tmp_path / "two"
+    folder.mkdir()
+    for name in ("sec4.2_energy_sweep.toml", "sec4.3.3_resistance.toml"):
+        shutil.copy(paper_copy / name, folder)
+    out = tmp_path / "out"
+    code, _, err, sent = terminate_after_first_case(
+        SLOW_BATCH.format(tests=str(Path(__file__).resolve().parent), fakes=str(fakes)),
+        ["batch", folder, "--out-dir", out, "--workers", "2", "--mesh-intervals", K, "--no-figures"], tmp_path,
+        timeout_s=120.0)
+    assert sent, err
+    assert code == 130, (code, err)
+    assert err.strip().splitlines()[-1].startswith(f"interrupted: the cases finished so far are stored in {out}")
+    assert "Traceback" not in err
+    stored = [s for f in out.glob("*.h5") for s in results.read_summaries(f)]
+    assert 1 <= len(stored) <= 2 and all(s.ok for s in stored)
+
+
 @pytest.mark.slow
 def test_real_solver_one_case_per_section(paper_copy, tmp_path):
     """The real OCP on one case of every section's study (the studies' own marrakesh-fit, 40 intervals): each

@@ -4,15 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import h5py
 import pytest
+from conftest import terminate_after_first_case
 
 from fe_strategy.study import store as results
 from fe_strategy.study.chains import CaseTask, independent_runs, plan_chains, solve_order
@@ -215,27 +212,6 @@ main()
 CLI_SOLVE = "from fe_strategy.cli import main; main()"
 
 
-def _terminate_after_first_case(code: str, args, cwd, timeout_s: float = 600.0):
-    """Run ``python -c code args...``; send SIGTERM (what a scheduler or CI sends at its time limit) once
-    stderr reports the first finished case.  Returns (exit code, stdout, stderr, whether it was sent)."""
-    proc = subprocess.Popen([sys.executable, "-c", code, *map(str, args)], cwd=cwd, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    watchdog = threading.Timer(timeout_s, proc.kill)  # a run that hangs fails the test rather than hanging it
-    watchdog.start()
-    sent, head = False, []
-    try:
-        for line in proc.stderr:
-            head.append(line)
-            if " optimal: lap " in line:  # the reporter's line for a finished case
-                proc.send_signal(signal.SIGTERM)
-                sent = True
-                break
-        out, err = proc.communicate()
-    finally:
-        watchdog.cancel()
-    return proc.returncode, out, "".join(head) + err, sent
-
-
 def _assert_stopped_cleanly(code, err, sent, out, n_cases):
     assert sent, err
     assert code == 130, (code, err)
@@ -252,7 +228,7 @@ def test_sigterm_stops_a_solve_like_ctrl_c(write_study, tmp_path):
     """SIGTERM during a solve inside IPOPT: the finished case is kept, the run says so and exits 130."""
     study = write_study(SWEEP, name="term")
     out = tmp_path / "term.h5"
-    code, _, err, sent = _terminate_after_first_case(
+    code, _, err, sent = terminate_after_first_case(
         SLOW_FAKE_SOLVE.format(tests=str(Path(__file__).resolve().parent)), ["solve", study, "--out", out],
         tmp_path)
     stored = _assert_stopped_cleanly(code, err, sent, out, 5)
@@ -267,7 +243,7 @@ def test_sigterm_stops_a_real_solve_like_ctrl_c(write_study, tmp_path):
            '[[cases]]\nid = "e0.8"\nenergy_cap_kwh = 0.8\n'
     study = write_study(body, name="realterm", intervals=40)
     out = tmp_path / "realterm.h5"
-    code, _, err, sent = _terminate_after_first_case(CLI_SOLVE, ["solve", study, "--out", out], tmp_path)
+    code, _, err, sent = terminate_after_first_case(CLI_SOLVE, ["solve", study, "--out", out], tmp_path)
     _assert_stopped_cleanly(code, err, sent, out, 3)
 
 

@@ -23,7 +23,8 @@ from fe_strategy.study.batch import DEFAULT_OUT_DIR
 
 class _RichBatchReporter(PaperBatchReporter):
     """One progress bar over every case of the batch (reused cases count as done at once), the study and
-    case being solved, the last result, elapsed time; one line per finished case (also in logs)."""
+    case being solved, the last result, elapsed time; one line per finished case, with its study's name
+    (also in logs)."""
 
     def __init__(self, console):
         self.console = console
@@ -56,7 +57,8 @@ class _RichBatchReporter(PaperBatchReporter):
             self.progress.update(self.task, description=escape(f"{study.name}: solving {case_id}"))
 
     def case_finished(self, study, summary) -> None:
-        self._print(case_line(summary, indent="  "))
+        # The study's name on every line: with --workers the studies run side by side and their lines mix.
+        self._print(case_line(summary, indent=f"  {escape(study.name)} "))
         if self.progress is not None:
             self.progress.update(self.task, advance=1, description=escape(study.name),
                                  last=escape(f"last: {summary.case_id} {summary.status}"))

@@ -19,12 +19,15 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from fe_strategy.errors import OptionError, UserError
-from fe_strategy.study.parallel import make_backend
+from fe_strategy.study.chains import watch_ctrl_c
+from fe_strategy.study.parallel import JOB_PRIORITY, POLL_S, make_backend
 from fe_strategy.study.runner import Reporter, StudyRun, run_study
 from fe_strategy.study.spec import ResolvedStudy, expand_cases, load_study, resolve_study
 
@@ -218,24 +221,70 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
     batch = BatchRun(Path(directory), out_dir, [], mesh_intervals, workers)
     reporter.batch_begin([s for _, s in loaded], outs)
     # One pool of workers for the whole batch: a worker keeps the NLPs it built for the next study's cases
-    # of the same car, track and mesh.
+    # of the same car, track and mesh.  A pool that serves runs at once takes the studies side by side.
     backend = make_backend(workers) if workers > 1 else None
+    side_by_side = getattr(backend, "concurrent_runs", False)
+    runs = (_side_by_side if side_by_side else _one_after_another)(loaded, outs, backend, force, workers,
+                                                                     problem_factory, reporter)
     try:
         for (path, study), out in zip(loaded, outs, strict=True):
             result = StudyResult(path, study, out)
+            result.run, solve_s = next(runs)
             t0 = time.perf_counter()
-            result.run = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
-                                   reporter=_StudyReporter(reporter, study), backend=backend)
             if after_study is not None:
                 after_study(result)
-            result.wall_s = time.perf_counter() - t0
+            result.wall_s = solve_s + time.perf_counter() - t0
             batch.studies.append(result)
             reporter.study_end(result)
         batch.wall_s = time.perf_counter() - t_batch
         if after_batch is not None:
             after_batch(batch)
     finally:
+        runs.close()        # studies still running side by side are stopped (Ctrl-C, or a study raised)
         if backend is not None:
             backend.close()
         reporter.batch_end(batch)
     return batch
+
+
+def _one_after_another(loaded, outs, backend, force, workers, problem_factory, reporter):
+    """(run, its wall time) of each study in order, each solved when asked for (after the one before)."""
+    for (_, study), out in zip(loaded, outs, strict=True):
+        t0 = time.perf_counter()
+        run = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
+                        reporter=_StudyReporter(reporter, study), backend=backend)
+        yield run, time.perf_counter() - t0
+
+
+def _side_by_side(loaded, outs, backend, force, workers, problem_factory, reporter):
+    """(run, its wall time) of each study in order, all of them solved at once, one thread each, on the
+    shared pool: the first study's jobs go first (``JOB_PRIORITY``), the later ones take the workers it
+    leaves idle (a chain alone, a polish, the tail of its sweep), so no core waits for a study to end.
+
+    Every study's chains, warm starts and re-solves are the same as one after another (they depend on its
+    cases alone), so are its results.  Ctrl-C (the main thread) stops the pool's runs and every thread."""
+
+    def solve(priority: int, study: ResolvedStudy, out: Path):
+        JOB_PRIORITY.set(priority)
+        t0 = time.perf_counter()
+        run = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
+                        reporter=_StudyReporter(reporter, study), backend=backend)
+        return run, time.perf_counter() - t0
+
+    pool = ThreadPoolExecutor(max_workers=len(loaded), thread_name_prefix="fe-strategy-study")
+    futures = [pool.submit(solve, k, study, out) for k, ((_, study), out) in enumerate(zip(loaded, outs, strict=True))]
+    try:
+        with watch_ctrl_c():
+            for future in futures:
+                while True:
+                    try:
+                        # A timeout, so Ctrl-C reaches this (the main) thread while it waits.
+                        yield future.result(timeout=POLL_S)
+                        break
+                    except FutureTimeout:
+                        continue
+    finally:
+        if not all(f.done() for f in futures):
+            # Stopped early (Ctrl-C, or a study raised): the pool stops its runs, so every thread ends.
+            backend.close()
+        pool.shutdown(wait=True, cancel_futures=True)

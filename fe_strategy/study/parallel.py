@@ -15,11 +15,15 @@ the workers need fe_strategy installed (the ``cluster`` extra: dask and distribu
 
 from __future__ import annotations
 
+import contextvars
+import itertools
 import multiprocessing as mp
 import multiprocessing.connection as mp_connection
 import os
 import pickle
+import queue
 import signal
+import threading
 import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
@@ -28,7 +32,7 @@ from typing import Any
 
 from fe_strategy.errors import OptionError
 
-__all__ = ["Backend", "DaskBackend", "ProcessBackend", "SerialBackend", "WorkerLost", "make_backend"]
+__all__ = ["JOB_PRIORITY", "Backend", "DaskBackend", "ProcessBackend", "SerialBackend", "WorkerLost", "make_backend"]
 
 # How often the parent wakes up to check that its workers are alive, s.
 POLL_S = 0.5
@@ -102,12 +106,47 @@ class _Worker:
     keys: set = field(default_factory=set)     # affinity keys of the jobs it has run
 
 
+#: The priority of the jobs this thread (context) hands a ProcessBackend: lower first, then in the order
+#: submitted.  A batch that runs its studies side by side gives each study's thread its place in the
+#: batch, so the first study's jobs go first and the later studies' fill the workers it leaves idle.
+JOB_PRIORITY: contextvars.ContextVar[int] = contextvars.ContextVar("fe_strategy_job_priority", default=0)
+
+
+@dataclass(eq=False)
+class _Run:
+    """One ``run`` call: the queue its generator reads ((job index, event), ``_JOB_DONE`` or
+    ``_BACKEND_STOPPED``) and what the dispatcher needs of it."""
+
+    chain_fn: Callable
+    affinity: Callable | None
+    events: queue.Queue = field(default_factory=queue.Queue)
+    stopped: threading.Event = field(default_factory=threading.Event)   # cancelled, its workers retired
+
+
+@dataclass(eq=False)
+class _Job:
+    run: _Run
+    index: int
+    job: Any
+    order: tuple[int, int]                     # (priority, submission number): the hand-out order
+
+
+_JOB_DONE = object()
+_BACKEND_STOPPED = object()
+
+
 class ProcessBackend(Backend):
     """A pool of N local processes (spawned: no state inherited by fork, the same on every platform).  Each
     runs one chain at a time; the pool lives until ``close()``, across ``run`` calls, so a worker builds a
     LapProblem once and re-solves it in every later job of that problem (a job goes to a worker that has
     built its problems when one is free: ``affinity``).  A worker that dies, or raises outside a case, is
-    replaced by a fresh process for the next job."""
+    replaced by a fresh process for the next job.
+
+    ``run`` may be called from several threads at once (``concurrent_runs``): one dispatcher thread owns the
+    workers and their pipes, hands out the pending jobs of every run in order of ``JOB_PRIORITY`` and
+    submission, and routes each event to the run it belongs to."""
+
+    concurrent_runs = True
 
     def __init__(self, workers: int):
         if workers < 1:
@@ -116,12 +155,143 @@ class ProcessBackend(Backend):
         self._ctx = mp.get_context("spawn")
         self._pool: list[_Worker] = []
         self.spawned = 0             # worker processes started over the pool's life
+        # Shared with the callers' threads, under the lock: the pending jobs, the runs being cancelled,
+        # the dispatcher and the closing flag.  The workers, their pipes and ``_busy`` are the dispatcher's.
+        self._lock = threading.Lock()
+        self._pending: list[_Job] = []
+        self._cancelled: set[_Run] = set()
+        self._dispatcher: threading.Thread | None = None
+        self._closing = False
+        self._failure = ""
+        self._busy: dict[_Worker, _Job] = {}
+        self._submitted = itertools.count()
+        self._wake_in, self._wake_out = mp_connection.Pipe(duplex=False)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    # ---- the callers' threads ------------------------------------------------------------------
+    def run(self, jobs, chain_fn, affinity=None):
+        """``affinity(job)``: a set of keys (problem hashes) a worker keeps built once it has run the job."""
+        jobs = list(jobs)
+        if not jobs:
+            return
+        run = _Run(chain_fn, affinity)
+        priority = JOB_PRIORITY.get()
+        with self._lock:
+            if self._closing:
+                raise RuntimeError("the process backend is closed")
+            self._pending += [_Job(run, i, job, (priority, next(self._submitted))) for i, job in enumerate(jobs)]
+            self._pending.sort(key=lambda j: j.order)
+            if self._dispatcher is None:
+                self._dispatcher = threading.Thread(target=self._dispatch, name="fe-strategy-pool", daemon=True)
+                self._dispatcher.start()
+        self._wake()
+        remaining = len(jobs)
+        finished = False
+        try:
+            while remaining:
+                try:
+                    item = run.events.get(timeout=POLL_S)    # a timeout, so Ctrl-C reaches the main thread
+                except queue.Empty:
+                    continue
+                if item is _JOB_DONE:
+                    remaining -= 1
+                elif item is _BACKEND_STOPPED:
+                    raise RuntimeError(f"the process backend stopped: {self._failure or 'closed'}")
+                else:
+                    yield item
+            finished = True
+        finally:
+            if not finished:
+                self._cancel(run)
+
+    def _cancel(self, run: _Run) -> None:
+        """A run stopped early (Ctrl-C, or its caller stopped reading): its pending jobs are dropped, and the
+        workers busy with its jobs (mid-chain) are stopped before this returns."""
+        with self._lock:
+            self._pending = [j for j in self._pending if j.run is not run]
+            dispatching = self._dispatcher is not None and self._dispatcher.is_alive()
+            if dispatching:
+                self._cancelled.add(run)
+        if dispatching:
+            self._wake()
+            while not run.stopped.wait(timeout=POLL_S) and self._dispatcher.is_alive():
+                pass
+
+    def _wake(self) -> None:
+        try:
+            self._wake_out.send(None)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        """Stop the dispatcher and every worker: each idle one is told to finish, one that does not within 2 s
+        is terminated.  A run still reading gets RuntimeError."""
+        with self._lock:
+            self._closing = True
+            dispatcher = self._dispatcher
+        if dispatcher is not None:
+            self._wake()
+            dispatcher.join()
+        for worker in self._pool:
+            try:
+                worker.jobs.send(None)
+            except OSError:
+                pass
+        for worker in self._pool:
+            worker.process.join(timeout=2)
+        for worker in list(self._pool):
+            self._retire(worker)
+
+    # ---- the dispatcher thread -----------------------------------------------------------------
+    def _dispatch(self) -> None:
+        try:
+            while True:
+                with self._lock:
+                    if self._closing:
+                        break
+                    self._stop_cancelled()
+                    self._hand_out()
+                busy = list(self._busy)
+                waiting = [self._wake_in] + [w.events for w in busy] + [w.process.sentinel for w in busy]
+                if self._wake_in in mp_connection.wait(waiting, timeout=POLL_S):
+                    while self._wake_in.poll():
+                        self._wake_in.recv()
+                for worker in busy:
+                    self._read(worker)
+        except BaseException as exc:  # a bug here must not leave the runs waiting for ever
+            self._failure = f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self._stop_everything()
+
+    def _stop_everything(self) -> None:
+        """The dispatcher's end (close, or a crash): busy workers stopped, every waiting run told."""
+        with self._lock:
+            self._closing = True
+            runs = {j.run for j in self._pending} | {j.run for j in self._busy.values()} | self._cancelled
+            self._pending.clear()
+            for worker in list(self._busy):
+                del self._busy[worker]
+                self._retire(worker)
+            for run in runs:
+                run.stopped.set()
+                run.events.put(_BACKEND_STOPPED)
+            self._cancelled.clear()
+
+    def _stop_cancelled(self) -> None:
+        """Retire the workers busy with a cancelled run's jobs, then tell the run it has stopped."""
+        for worker, job in list(self._busy.items()):
+            if job.run in self._cancelled:
+                del self._busy[worker]
+                self._retire(worker)
+        for run in self._cancelled:
+            run.stopped.set()
+        self._cancelled.clear()
 
     def _spawn(self) -> _Worker:
         jobs_out, jobs_in = self._ctx.Pipe(duplex=False)
@@ -146,26 +316,27 @@ class ProcessBackend(Backend):
         worker.jobs.close()
         worker.events.close()
 
-    def _hand_out(self, pending: list, busy: dict, chain_fn, affinity) -> None:
-        """Give pending jobs to idle workers (a job whose problems a worker has built goes there first),
-        then to new ones, up to ``workers`` at once."""
-        while pending and len(busy) < self.workers:
-            idle = [w for w in self._pool if w not in busy.values()]
+    def _hand_out(self) -> None:
+        """Give pending jobs to idle workers, then to new ones, up to ``workers`` at once: the first job in
+        hand-out order, or, among the jobs of its priority, one whose problems the worker has built."""
+        while self._pending and len(self._busy) < self.workers:
+            idle = [w for w in self._pool if w not in self._busy]
             worker = idle[0] if idle else self._spawn()
-            pick = next((k for k, (_, job) in enumerate(pending)
-                         if affinity is not None and affinity(job) <= worker.keys), 0)
-            index, job = pending[pick]
+            top = self._pending[0].order[0]
+            pick = next((k for k, j in enumerate(self._pending) if j.order[0] == top and j.run.affinity is not None
+                         and j.run.affinity(j.job) <= worker.keys), 0)
+            job = self._pending[pick]
             try:
-                worker.jobs.send((index, chain_fn, job))
+                worker.jobs.send((job.index, job.run.chain_fn, job.job))
             except OSError:
                 if idle:                    # it died while idle: another takes the job
                     self._retire(worker)
                     continue
-                # A new process that died at once: the run reports the job lost, with the exit code.
-            pending.pop(pick)
-            if affinity is not None:
-                worker.keys |= affinity(job)
-            busy[index] = worker
+                # A new process that died at once: the job is reported lost, with the exit code.
+            self._pending.pop(pick)
+            if job.run.affinity is not None:
+                worker.keys |= job.run.affinity(job.job)
+            self._busy[worker] = job
 
     @staticmethod
     def _received(worker: _Worker) -> list:
@@ -178,51 +349,31 @@ class ProcessBackend(Backend):
             pass
         return out
 
-    def run(self, jobs, chain_fn, affinity=None):
-        """``affinity(job)``: a set of keys (problem hashes) a worker keeps built once it has run the job."""
-        pending = list(enumerate(jobs))
-        busy: dict[int, _Worker] = {}
-        finished = False
-        try:
-            while pending or busy:
-                self._hand_out(pending, busy, chain_fn, affinity)
-                waiting = [w.events for w in busy.values()] + [w.process.sentinel for w in busy.values()]
-                mp_connection.wait(waiting, timeout=POLL_S)
-                for index, worker in list(busy.items()):
-                    # Alive or not before reading: whatever a dead worker sent is in its pipe by now.
-                    alive = worker.process.is_alive()
-                    for job_index, kind, payload in self._received(worker):
-                        if kind == "event":
-                            yield job_index, payload
-                            continue
-                        busy.pop(job_index, None)
-                        if kind == "error":
-                            self._retire(worker)
-                            yield job_index, WorkerLost(str(payload))
-                    if index in busy and not alive:
-                        # Dead with its pipe read to the end, and no word that the job ended.
-                        busy.pop(index)
-                        code = worker.process.exitcode
-                        self._retire(worker)
-                        yield index, WorkerLost(f"worker process died (exit code {code})")
-            finished = True
-        finally:
-            if not finished:
-                # Stopped early (Ctrl-C, or the caller stopped reading): the busy workers are mid-chain.
-                for worker in list(self._pool):
-                    self._retire(worker)
-
-    def close(self) -> None:
-        """Stop every worker: each idle one is told to finish, one that does not within 2 s is terminated."""
-        for worker in self._pool:
-            try:
-                worker.jobs.send(None)
-            except OSError:
-                pass
-        for worker in self._pool:
-            worker.process.join(timeout=2)
-        for worker in list(self._pool):
+    def _read(self, worker: _Worker) -> None:
+        """Route what a busy worker sent to its run; a job that ended (done, raised, or its worker died) is
+        marked done for its run."""
+        job = self._busy.get(worker)
+        if job is None:
+            return
+        # Alive or not before reading: whatever a dead worker sent is in its pipe by now.
+        alive = worker.process.is_alive()
+        for job_index, kind, payload in self._received(worker):
+            if kind == "event":
+                job.run.events.put((job_index, payload))
+                continue
+            self._busy.pop(worker, None)
+            if kind == "error":
+                self._retire(worker)
+                job.run.events.put((job_index, WorkerLost(str(payload))))
+            job.run.events.put(_JOB_DONE)
+            return
+        if not alive:
+            # Dead with its pipe read to the end, and no word that the job ended.
+            self._busy.pop(worker, None)
+            code = worker.process.exitcode
             self._retire(worker)
+            job.run.events.put((job.index, WorkerLost(f"worker process died (exit code {code})")))
+            job.run.events.put(_JOB_DONE)
 
 
 def make_backend(workers: int, scheduler: str | None = None) -> Backend:
