@@ -191,8 +191,14 @@ def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_p
     pngs = sorted(p.name for p in (out / f"figures_k{K}").glob("*.png"))
     assert len(pngs) == len(batch.figures) >= 20
     assert "fig10_energy_fit.png" in pngs and "fig20_energy_curves.png" in pngs
+    # Every case solved once: the three that an earlier section has too are copied from it.
+    copied = {(r.name, cid): results.read_summary(r.out, cid).copied_from
+              for r in batch.studies for cid in r.run.copied}
+    assert copied == {("sec4.2_energy_sweep", "enone"): "sec4.1_references/ref1",
+                      ("sec4.3.1_soc_cases", "soc1_tb25"): "sec4.2_energy_sweep/e1.6",
+                      ("sec4.4_gen2_gen3", "table7_gen2"): "sec4.3.1_soc_cases/soc1_tb35"}
     for study in batch.studies:
-        assert study.wall_s > 0 and len(study.solved) == len(study.study.cases)
+        assert study.wall_s > 0 and len(study.solved) + len(study.run.copied) == len(study.study.cases)
 
 
 def test_a_failed_case_is_flagged_in_the_report_and_exits_1(paper_copy, tmp_path, scaled, cli):
@@ -219,15 +225,19 @@ def test_resume_reuses_solved_cases(paper_copy, tmp_path, scaled):
     with pytest.raises(KeyboardInterrupt):
         run_paper_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake)
     assert len(scaled.calls) == 20
-    # Stored so far: the cases finished before the 20th call (some calls are boundary re-solves).
-    stored = sum(1 for f in out.glob("*.h5") for s in results.read_summaries(f) if s.ok)
-    assert 0 < stored < 20
+    # Stored so far: the cases finished before the 20th call (some calls are boundary re-solves), and the
+    # copies of those a later study has too.
+    summaries = [s for f in out.glob("*.h5") for s in results.read_summaries(f)]
+    stored = sum(1 for s in summaries if s.ok)
+    assert 0 < stored - sum(1 for s in summaries if s.copied_from) < 20
     scaled.interrupt_at = None
     first = run_paper_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, report=False)
     assert first.exit_code == 0, (first.failed, first.fit_errors)
     solved = sum(len(s.solved) for s in first.studies)
     reused = sum(len(s.reused) for s in first.studies)
-    assert solved == n_cases - stored and reused == stored   # the interrupted solve was not stored
+    copied_now = sum(len(s.run.copied) for s in first.studies)
+    # The interrupted solve was not stored; the resumed run solves the rest (a case it copies is "reused").
+    assert solved == n_cases - stored - copied_now and reused == stored + copied_now
     calls = len(scaled.calls)
     again = run_paper_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, figures=False)
     assert len(scaled.calls) == calls                   # nothing solved again
@@ -305,7 +315,9 @@ class ChainFake(ScaledFake):
 def test_studies_side_by_side_store_what_one_after_another_stores(paper_copy, tmp_path, scaled, monkeypatch):
     """With --workers 2 the batch runs its studies side by side on one pool (a thread each): every case is
     solved from the same start as in the batch run one study after another, so the stored results are
-    the same; the report's hooks still run in study order, each after its own study's solves."""
+    the same; the report's hooks still run in study order, each after its own study's solves.  A case that
+    an earlier study has too (the same spec hash: sec. 4.2's unlimited lap is Table 5's Ref 1) is solved once
+    and copied, so both studies store the same lap."""
     monkeypatch.setattr(ChainFake, "calls", [])
     folder = tmp_path / "three"
     folder.mkdir()
@@ -318,12 +330,16 @@ def test_studies_side_by_side_store_what_one_after_another_stores(paper_copy, tm
         batch = run_batch(folder, out, mesh_intervals=K, workers=workers, problem_factory=ChainFake,
                           after_study=lambda r, hooks=hooks: hooks.append((r.name, len(r.solved))))
         assert batch.exit_code == 0
-        assert hooks == [("sec4.1_references", 2), ("sec4.2_energy_sweep", 13), ("sec4.3.3_resistance", 3)]
-        stored[workers] = {(f.name, s.case_id): (s.status, s.lap_time_s, s.energy_kwh, s.warm_start_from)
+        assert hooks == [("sec4.1_references", 2), ("sec4.2_energy_sweep", 12), ("sec4.3.3_resistance", 3)]
+        assert [r.run.copied for r in batch.studies] == [[], ["enone"], []]
+        stored[workers] = {(f.name, s.case_id): (s.status, s.lap_time_s, s.energy_kwh, s.warm_start_from,
+                                                 s.copied_from)
                            for f in sorted(out.glob("*.h5")) for s in results.read_summaries(f)}
     assert len(stored[1]) == 18 and stored[2] == stored[1]
+    ref1 = stored[1][(f"sec4.1_references_k{K}.h5", "ref1")]
+    assert stored[1][(f"sec4.2_energy_sweep_k{K}.h5", "enone")] == (*ref1[:4], "sec4.1_references/ref1")
     # The fake records its chain in its laps: a cold start is slower than the warm chain's neighbours.
-    assert len({lap for _, lap, _, _ in stored[1].values()}) > 10
+    assert len({lap for _, lap, *_ in stored[1].values()}) > 10
 
 
 # A fake whose worker processes solve their first case at once and then "run in IPOPT" for minutes: a

@@ -77,6 +77,30 @@ def test_without_the_rule_the_drifting_sweep_rises_and_with_it_every_lap_falls_w
         assert lap <= before[cap]
 
 
+def test_the_inclusion_rule_starts_from_the_polished_laps(drifting, write_study, tmp_path, monkeypatch):
+    """The boundary polish runs before the inclusion rule: the rule must compare against (and keep) the
+    polished laps, else a re-solve slower than a polished lap but faster than its chain lap would replace it
+    (a case keeps the fastest of its solves)."""
+    import fe_strategy.study.runner as runner
+
+    seen = {}
+    rule = runner._enforce_inclusion
+
+    def spy(backend, best, *args):
+        seen.update({cid: lap for cid, (lap, _) in best.items()})
+        return rule(backend, best, *args)
+
+    monkeypatch.setattr(runner, "_enforce_inclusion", spy)
+    study = write_study(f"[grid]\nenergy_cap_kwh = [{CAPS}]\n", name="drift")
+    run = run_study(study, tmp_path / "both.h5", chain_cases=4)
+    assert run.polished
+    by_id = {s.case_id: s for s in run.summaries}
+    for cid in run.polished:
+        (record,) = [r for r in by_id[cid].resolves if r["kind"] == "polish"]
+        assert seen[cid] == pytest.approx(record["after_s"], rel=1e-12) and record["after_s"] < record["before_s"]
+    assert all(seen[s.case_id] == pytest.approx(s.lap_time_s, rel=1e-12) for s in run.summaries)
+
+
 def test_serial_two_workers_dask_and_a_resumed_run_agree_exactly(drifting, write_study, tmp_path):
     import distributed
 

@@ -224,8 +224,8 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
     # of the same car, track and mesh.  A pool that serves runs at once takes the studies side by side.
     backend = make_backend(workers) if workers > 1 else None
     side_by_side = getattr(backend, "concurrent_runs", False)
-    runs = (_side_by_side if side_by_side else _one_after_another)(loaded, outs, backend, force, workers,
-                                                                     problem_factory, reporter)
+    runs = (_side_by_side if side_by_side else _one_after_another)(loaded, outs, _same_cases(loaded), backend,
+                                                                     force, workers, problem_factory, reporter)
     try:
         for (path, study), out in zip(loaded, outs, strict=True):
             result = StudyResult(path, study, out)
@@ -247,32 +247,71 @@ def run_batch(directory: str | Path, out_dir: str | Path = DEFAULT_OUT_DIR, *, m
     return batch
 
 
-def _one_after_another(loaded, outs, backend, force, workers, problem_factory, reporter):
+def _same_cases(loaded) -> list[dict[str, tuple[int, str]]]:
+    """For each study: case id -> (index, case id) of the same case (the same spec hash: track, car, mesh,
+    phases and conditions) in the first earlier study of the batch that has it."""
+    from fe_strategy.study import store as results
+
+    first: dict[str, tuple[int, str]] = {}
+    out = []
+    for k, (_, study) in enumerate(loaded):
+        track_fp = results.track_fingerprint(study.track, study.track_ref)
+        same = {}
+        for case in study.cases:
+            h = results.spec_hash(case, study, track_fp)
+            if h in first:
+                same[case.case_id] = first[h]
+            else:
+                first[h] = (k, case.case_id)
+        out.append(same)
+    return out
+
+
+def _copies(same: dict[str, tuple[int, str]], loaded, done: dict[int, StudyRun]) -> dict[str, tuple[str, Any]]:
+    """The copies a study takes from the earlier studies' runs: case id -> ("study/case", solution), for the
+    same cases those runs solved (a case an earlier study reused from its file is not in its run)."""
+    out = {}
+    for cid, (j, other) in same.items():
+        solution = done[j].solutions.get(other)
+        if solution is not None:
+            out[cid] = (f"{loaded[j][1].name}/{other}", solution)
+    return out
+
+
+def _one_after_another(loaded, outs, same_cases, backend, force, workers, problem_factory, reporter):
     """(run, its wall time) of each study in order, each solved when asked for (after the one before)."""
-    for (_, study), out in zip(loaded, outs, strict=True):
+    done: dict[int, StudyRun] = {}
+    for k, ((_, study), out) in enumerate(zip(loaded, outs, strict=True)):
         t0 = time.perf_counter()
-        run = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
-                        reporter=_StudyReporter(reporter, study), backend=backend)
-        yield run, time.perf_counter() - t0
+        done[k] = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
+                            reporter=_StudyReporter(reporter, study), backend=backend,
+                            copies=_copies(same_cases[k], loaded, done))
+        yield done[k], time.perf_counter() - t0
 
 
-def _side_by_side(loaded, outs, backend, force, workers, problem_factory, reporter):
+def _side_by_side(loaded, outs, same_cases, backend, force, workers, problem_factory, reporter):
     """(run, its wall time) of each study in order, all of them solved at once, one thread each, on the
     shared pool: the first study's jobs go first (``JOB_PRIORITY``), the later ones take the workers it
-    leaves idle (a chain alone, a polish, the tail of its sweep), so no core waits for a study to end.
+    leaves idle (a chain alone, a polish, the tail of its sweep), so no core waits for a study to end.  A
+    study that has a case of an earlier study waits for that study and copies its solution.
 
     Every study's chains, warm starts and re-solves are the same as one after another (they depend on its
-    cases alone), so are its results.  Ctrl-C (the main thread) stops the pool's runs and every thread."""
+    cases and its copies alone), so are its results.  Ctrl-C (the main thread) stops the pool's runs and
+    every thread."""
+    futures = []
 
-    def solve(priority: int, study: ResolvedStudy, out: Path):
-        JOB_PRIORITY.set(priority)
+    def solve(k: int, study: ResolvedStudy, out: Path):
+        JOB_PRIORITY.set(k)
         t0 = time.perf_counter()
+        done = {j: futures[j].result()[0] for j in sorted({j for j, _ in same_cases[k].values()})}
         run = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
-                        reporter=_StudyReporter(reporter, study), backend=backend)
+                        reporter=_StudyReporter(reporter, study), backend=backend,
+                        copies=_copies(same_cases[k], loaded, done))
         return run, time.perf_counter() - t0
 
     pool = ThreadPoolExecutor(max_workers=len(loaded), thread_name_prefix="fe-strategy-study")
-    futures = [pool.submit(solve, k, study, out) for k, ((_, study), out) in enumerate(zip(loaded, outs, strict=True))]
+    for k, ((_, study), out) in enumerate(zip(loaded, outs, strict=True)):
+        futures.append(pool.submit(solve, k, study, out))
     try:
         with watch_ctrl_c():
             for future in futures:

@@ -107,6 +107,10 @@ class StudyRun:
     other_cases: list[str]                     # in the file but not in this study
     polished: list[str] = field(default_factory=list)   # replaced by a faster boundary re-solve
     included: list[str] = field(default_factory=list)   # replaced by a faster re-solve from tighter limits
+    copied: list[str] = field(default_factory=list)     # stored from ``copies``, not solved here
+    # The solutions of this run's results, NLP vectors included (case id -> LapSolution): what a later
+    # study of a batch copies for the same case and warm-starts from.
+    solutions: dict[str, Any] = field(default_factory=dict)
 
     @property
     def failed(self) -> list[results.CaseSummary]:
@@ -123,12 +127,16 @@ def default_output(study: ResolvedStudy, mesh_intervals: int | None = None) -> P
 def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, *, force: bool = False,
               workers: int = 1, mesh_intervals: int | None = None, problem_factory: Callable[..., Any] | None = None,
               reporter: Reporter | None = None, backend: Backend | None = None, chain_cases: int | None = None,
-              polish: bool = True, inclusion: bool = True) -> StudyRun:
+              polish: bool = True, inclusion: bool = True,
+              copies: dict[str, tuple[str, Any]] | None = None) -> StudyRun:
     """Solve every case of a study that is not already in ``out``; returns what is stored afterwards.
 
     ``workers``: chains solved at once (the chains themselves never depend on it); ``chain_cases``:
     cases per chain (default CHAIN_CASES); ``polish``: re-solve at the chain boundaries; ``inclusion``:
-    re-solve every case slower than a case of tighter limits from it (``fe_strategy.study.inclusion``)."""
+    re-solve every case slower than a case of tighter limits from it (``fe_strategy.study.inclusion``);
+    ``copies``: case id -> ("study/case", solution) for cases of this study already solved in this run
+    elsewhere (a batch's earlier study, the same spec hash): stored as they are, never solved here (with
+    ``force`` too), and warm starts for the rest with their NLP vectors, as a chain's own cases are."""
     if not isinstance(study, ResolvedStudy):
         path = Path(study)
         study = resolve_study(load_study(path), path, mesh_intervals)
@@ -150,11 +158,16 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
         problems.setdefault(ph, ProblemSpec(study.track, case.car, study.mesh, case.phases))
         tasks[case.case_id] = CaseTask(case.case_id, case.index, dict(case.fields), case.conditions, ph)
 
+    copies = {cid: copy for cid, copy in (copies or {}).items() if cid in tasks and copy[1].stats.ok}
+    for cid, (where, solution) in copies.items():
+        results.write_case(out, cid, spec=specs[cid], spec_hash=hashes[cid], problem_hash=tasks[cid].problem_hash,
+                           solution=solution, index=tasks[cid].index, study_name=study.name, copied_from=where)
     stored = {s.case_id: s for s in results.read_summaries(out)} if out.exists() else {}
     todo, reused = [], []
     for case in study.cases:
         s = stored.get(case.case_id)
-        if not force and s is not None and s.spec_hash == hashes[case.case_id] and s.status in results.FINAL_STATUSES:
+        if case.case_id in copies or (not force and s is not None and s.spec_hash == hashes[case.case_id]
+                                      and s.status in results.FINAL_STATUSES):
             reused.append(case.case_id)
         else:
             todo.append(tasks[case.case_id])
@@ -162,11 +175,13 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
 
     # Warm starts from the file: its results of the same problems (not with --force: then nothing old is
     # trusted, not even as a starting point).
-    seeds: list[Seed] = []
+    seeds: list[Seed] = [Seed(cid, tasks[cid].problem_hash, realised_fields(tasks[cid].fields, stored[cid].energy_kwh,
+                                                                           stored[cid].delta_t_k), solution)
+                         for cid, (_, solution) in copies.items()]
     if not force and todo:
         wanted = {t.problem_hash for t in todo}
         for s in stored.values():
-            if s.ok and s.has_trajectory and s.problem_hash in wanted:
+            if s.case_id not in copies and s.ok and s.has_trajectory and s.problem_hash in wanted:
                 fields_ = realised_fields({k: s.spec.get(k) for k in tasks[todo[0].case_id].fields}, s.energy_kwh,
                                           s.delta_t_k)
                 seeds.append(Seed(s.case_id, s.problem_hash, fields_, results.load_solution(out, s.case_id)))
@@ -178,6 +193,8 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
     solved: list[str] = []
     polished: list[str] = []
     included: list[str] = []
+    best: dict[str, tuple[float, Any]] = {cid: (stored[cid].lap_time_s, None) for cid in reused if stored[cid].ok}
+    best.update({cid: (stored[cid].lap_time_s, solution) for cid, (_, solution) in copies.items()})
     owned = None        # a backend made here is closed here; one passed in belongs to the caller
     try:
         with watch_ctrl_c():
@@ -197,13 +214,13 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
                 for (c, _), ids in zip(runs, run_order, strict=True):
                     order[c].extend(ids)
                 solved = [cid for ids in order for cid in ids]
+                best.update(_best_laps(outcomes))
                 if polish:
                     polish_jobs = plan_polish(order, outcomes, tasks, problems, factory)
                     if polish_jobs:
-                        polished = _collect_polish(backend, polish_jobs, _best_laps(outcomes), store, reporter)
+                        # ``best`` follows the polish, so a later re-solve must beat the polished lap.
+                        polished = _collect_polish(backend, polish_jobs, best, store, reporter)
             if inclusion:
-                best = {**{cid: (stored[cid].lap_time_s, None) for cid in reused if stored[cid].ok},
-                        **_best_laps(outcomes)}
                 included = _enforce_inclusion(backend or SerialBackend(), best, store, tasks, problems, factory,
                                               reporter)
     finally:
@@ -211,7 +228,8 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
             owned.close()
         reporter.end()
     summaries = results.read_summaries(out, [c.case_id for c in study.cases])
-    return StudyRun(out, study, summaries, solved, reused, other, polished, included)
+    solutions = {cid: solution for cid, (_, solution) in best.items() if solution is not None}
+    return StudyRun(out, study, summaries, solved, reused, other, polished, included, list(copies), solutions)
 
 
 def _finish(events):

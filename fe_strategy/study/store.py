@@ -189,6 +189,7 @@ class CaseSummary:
     resolves: list = field(default_factory=list)   # re-solves that replaced the lap: kind, from, before_s, after_s
     starts: list = field(default_factory=list)     # the cold starts' outcomes: line, status, lap_time_s
     sensitivity: dict = field(default_factory=dict)  # d(lap time)/d(parameter), s per unit (ocp.sensitivity)
+    copied_from: str = ""           # "study/case": the same case (spec hash), solved in a batch's earlier study
 
     @property
     def start_spread_s(self) -> float | None:
@@ -223,6 +224,7 @@ class CaseSummary:
         out["iterations"] = int(self.iterations)
         out["n_variables"] = int(self.n_variables)
         out["warm_start_from"] = self.warm_start_from or None
+        out["copied_from"] = self.copied_from or None
         out["resolves"] = list(self.resolves)
         out["cold_starts"] = list(self.starts)
         out["start_spread_s"] = _num(self.start_spread_s)
@@ -326,7 +328,7 @@ def _summary_from_group(group, case_id: str) -> CaseSummary:
         spec=spec, spec_hash=str(_attr(group, "spec_hash", "")), problem_hash=str(_attr(group, "problem_hash", "")),
         ipopt_status=str(_attr(group, "ipopt_status", "")), warm_start_from=str(_attr(group, "warm_start_from", "")),
         index=int(_attr(group, "index", 0)), has_trajectory="s" in group, resolves=resolves, starts=starts,
-        sensitivity=sensitivity)
+        sensitivity=sensitivity, copied_from=str(_attr(group, "copied_from", "")))
 
 
 def case_ids(path: str | Path) -> list[str]:
@@ -475,9 +477,10 @@ def atomic_update(path: str | Path, study_name: str | None = None):
 def write_case(path: str | Path, case_id: str, *, spec: dict, spec_hash: str, problem_hash: str = "",
                solution=None, status: str | None = None, message: str | None = None, index: int = 0,
                warm_start_from: str | None = None, study_name: str | None = None,
-               resolves: list[dict] | None = None) -> None:
+               resolves: list[dict] | None = None, copied_from: str | None = None) -> None:
     """Store (or replace) one case atomically; ``solution`` may be None for a solve that raised.
-    ``resolves``: the re-solves that replaced the case's lap (kind, from, before_s, after_s)."""
+    ``resolves``: the re-solves that replaced the case's lap (kind, from, before_s, after_s);
+    ``copied_from``: "study/case" when the solution is that of the same case solved in another study."""
     with atomic_update(path, study_name) as f:
         cases = f[CASES_GROUP]
         if case_id in cases:
@@ -502,6 +505,7 @@ def write_case(path: str | Path, case_id: str, *, spec: dict, spec_hash: str, pr
             "stages_json": json.dumps([st.to_dict() for st in getattr(stats, "stages", []) or []], default=str),
             "conditions_json": json.dumps(getattr(solution, "conditions", {}) or {}, default=str),
             "warm_start_from": warm_start_from or "",
+            "copied_from": copied_from or "",
             "resolves_json": json.dumps(resolves or [], default=str),
             "starts_json": json.dumps(getattr(stats, "starts", []) or [], default=str),
             "sensitivity_json": json.dumps(getattr(solution, "sensitivity", {}) if ok else {}),
