@@ -236,8 +236,8 @@ def test_resume_reuses_solved_cases(paper_copy, tmp_path, scaled):
     solved = sum(len(s.solved) for s in first.studies)
     reused = sum(len(s.reused) for s in first.studies)
     copied_now = sum(len(s.run.copied) for s in first.studies)
-    # The interrupted solve was not stored; the resumed run solves the rest (a case it copies is "reused").
-    assert solved == n_cases - stored - copied_now and reused == stored + copied_now
+    # The interrupted solve was not stored; the resumed run solves the rest or copies it from an earlier study.
+    assert solved + copied_now == n_cases - stored and reused == stored
     calls = len(scaled.calls)
     again = run_paper_batch(paper_copy, out, mesh_intervals=K, problem_factory=ScaledFake, figures=False)
     assert len(scaled.calls) == calls                   # nothing solved again
@@ -338,6 +338,14 @@ def test_studies_side_by_side_store_what_one_after_another_stores(paper_copy, tm
     assert len(stored[1]) == 18 and stored[2] == stored[1]
     ref1 = stored[1][(f"sec4.1_references_k{K}.h5", "ref1")]
     assert stored[1][(f"sec4.2_energy_sweep_k{K}.h5", "enone")] == (*ref1[:4], "sec4.1_references/ref1")
+    # The copy stands where the study's own chain would have solved it (here cold, as ref1 was): the study
+    # run alone stores the same laps from the same starts.
+    from fe_strategy.study.runner import run_study
+
+    alone = run_study(folder / "sec4.2_energy_sweep.toml", tmp_path / "alone.h5", mesh_intervals=K,
+                      problem_factory=ChainFake)
+    assert {s.case_id: (s.status, s.lap_time_s, s.energy_kwh, s.warm_start_from) for s in alone.summaries} == \
+        {cid: v[:4] for (f, cid), v in stored[1].items() if f.startswith("sec4.2")}
     # The fake records its chain in its laps: a cold start is slower than the warm chain's neighbours.
     assert len({lap for _, lap, *_ in stored[1].values()}) > 10
 

@@ -48,6 +48,8 @@ def _fmt(value, spec: str) -> str:
 def case_line(summary, indent: str = "") -> str:
     """One rich-markup line for a finished case: status, lap, energy, iterations, time, warm start."""
     start = f"warm from {summary.warm_start_from}" if summary.warm_start_from else "cold"
+    if getattr(summary, "copied_from", ""):
+        start = f"the same case as {summary.copied_from}, solved there"
     if summary.ok:
         return (f"{indent}[green]{escape(summary.case_id)}[/green] {summary.status}: lap {summary.lap_time_s:.3f} s, "
                 f"{summary.energy_kwh:.3f} kWh; {summary.iterations} it, {summary.solve_time_s:.1f} s ({start})")

@@ -47,6 +47,9 @@ class CaseTask:
     fields: dict
     conditions: LapConditions
     problem_hash: str
+    # ("study/case", solution): the same case solved in another study of the run (a batch), taken as this
+    # task's result in its place in the chain instead of a solve.
+    preset: tuple[str, Any] | None = None
 
 
 @dataclass
@@ -85,6 +88,7 @@ class CaseOutcome:
     solution: LapSolution | None = None   # None if the solve raised
     warm_start_from: str | None = None
     wall_s: float = 0.0
+    copied_from: str | None = None          # the task's preset: not solved here
 
 
 def _pick(pending: list[CaseTask], solved: list[tuple[str, str, dict]]) -> tuple[CaseTask, str | None]:
@@ -248,6 +252,15 @@ def run_chain(job: ChainJob) -> Iterator[tuple]:
         pending.remove(task)
         yield ("started", task.case_id, parent)
         t0 = time.perf_counter()
+        if task.preset is not None:
+            where, solution = task.preset
+            outcome = CaseOutcome(task.case_id, solution.stats.status, solution.stats.message, solution,
+                                  copied_from=where)
+            solved.append((task.case_id, task.problem_hash,
+                           realised_fields(task.fields, solution.energy_kwh, solution.delta_t_k)))
+            solutions[task.case_id] = solution
+            yield ("finished", outcome)
+            continue
         try:
             problem = _problem(factory, task.problem_hash, job.problems[task.problem_hash])
             if isinstance(problem, Exception):

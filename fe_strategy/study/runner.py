@@ -107,7 +107,7 @@ class StudyRun:
     other_cases: list[str]                     # in the file but not in this study
     polished: list[str] = field(default_factory=list)   # replaced by a faster boundary re-solve
     included: list[str] = field(default_factory=list)   # replaced by a faster re-solve from tighter limits
-    copied: list[str] = field(default_factory=list)     # stored from ``copies``, not solved here
+    copied: list[str] = field(default_factory=list)     # taken from ``copies`` in this run, not solved
     # The solutions of this run's results, NLP vectors included (case id -> LapSolution): what a later
     # study of a batch copies for the same case and warm-starts from.
     solutions: dict[str, Any] = field(default_factory=dict)
@@ -135,8 +135,9 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
     cases per chain (default CHAIN_CASES); ``polish``: re-solve at the chain boundaries; ``inclusion``:
     re-solve every case slower than a case of tighter limits from it (``fe_strategy.study.inclusion``);
     ``copies``: case id -> ("study/case", solution) for cases of this study already solved in this run
-    elsewhere (a batch's earlier study, the same spec hash): stored as they are, never solved here (with
-    ``force`` too), and warm starts for the rest with their NLP vectors, as a chain's own cases are."""
+    elsewhere (a batch's earlier study, the same spec hash): each is taken as the case's result in its
+    place in the chain instead of solving it, so the chains and their starts are those of a study that
+    solves it (``CaseTask.preset``)."""
     if not isinstance(study, ResolvedStudy):
         path = Path(study)
         study = resolve_study(load_study(path), path, mesh_intervals)
@@ -158,16 +159,14 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
         problems.setdefault(ph, ProblemSpec(study.track, case.car, study.mesh, case.phases))
         tasks[case.case_id] = CaseTask(case.case_id, case.index, dict(case.fields), case.conditions, ph)
 
-    copies = {cid: copy for cid, copy in (copies or {}).items() if cid in tasks and copy[1].stats.ok}
-    for cid, (where, solution) in copies.items():
-        results.write_case(out, cid, spec=specs[cid], spec_hash=hashes[cid], problem_hash=tasks[cid].problem_hash,
-                           solution=solution, index=tasks[cid].index, study_name=study.name, copied_from=where)
+    for cid, copy in (copies or {}).items():
+        if cid in tasks and copy[1].stats.ok:
+            tasks[cid].preset = copy
     stored = {s.case_id: s for s in results.read_summaries(out)} if out.exists() else {}
     todo, reused = [], []
     for case in study.cases:
         s = stored.get(case.case_id)
-        if case.case_id in copies or (not force and s is not None and s.spec_hash == hashes[case.case_id]
-                                      and s.status in results.FINAL_STATUSES):
+        if not force and s is not None and s.spec_hash == hashes[case.case_id] and s.status in results.FINAL_STATUSES:
             reused.append(case.case_id)
         else:
             todo.append(tasks[case.case_id])
@@ -175,13 +174,11 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
 
     # Warm starts from the file: its results of the same problems (not with --force: then nothing old is
     # trusted, not even as a starting point).
-    seeds: list[Seed] = [Seed(cid, tasks[cid].problem_hash, realised_fields(tasks[cid].fields, stored[cid].energy_kwh,
-                                                                           stored[cid].delta_t_k), solution)
-                         for cid, (_, solution) in copies.items()]
+    seeds: list[Seed] = []
     if not force and todo:
         wanted = {t.problem_hash for t in todo}
         for s in stored.values():
-            if s.case_id not in copies and s.ok and s.has_trajectory and s.problem_hash in wanted:
+            if s.ok and s.has_trajectory and s.problem_hash in wanted:
                 fields_ = realised_fields({k: s.spec.get(k) for k in tasks[todo[0].case_id].fields}, s.energy_kwh,
                                           s.delta_t_k)
                 seeds.append(Seed(s.case_id, s.problem_hash, fields_, results.load_solution(out, s.case_id)))
@@ -194,7 +191,6 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
     polished: list[str] = []
     included: list[str] = []
     best: dict[str, tuple[float, Any]] = {cid: (stored[cid].lap_time_s, None) for cid in reused if stored[cid].ok}
-    best.update({cid: (stored[cid].lap_time_s, solution) for cid, (_, solution) in copies.items()})
     owned = None        # a backend made here is closed here; one passed in belongs to the caller
     try:
         with watch_ctrl_c():
@@ -229,7 +225,9 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
         reporter.end()
     summaries = results.read_summaries(out, [c.case_id for c in study.cases])
     solutions = {cid: solution for cid, (_, solution) in best.items() if solution is not None}
-    return StudyRun(out, study, summaries, solved, reused, other, polished, included, list(copies), solutions)
+    copied = [cid for cid in solved if outcomes[cid].copied_from]
+    return StudyRun(out, study, summaries, [c for c in solved if c not in copied], reused, other, polished,
+                    included, copied, solutions)
 
 
 def _finish(events):
@@ -353,4 +351,5 @@ class _Store:
         results.write_case(self.out, cid, spec=self.specs[cid], spec_hash=self.hashes[cid],
                            problem_hash=task.problem_hash, solution=outcome.solution, status=outcome.status,
                            message=outcome.message, index=task.index, warm_start_from=outcome.warm_start_from,
-                           study_name=self.study.name, resolves=self.resolves.get(cid, []))
+                           study_name=self.study.name, resolves=self.resolves.get(cid, []),
+                           copied_from=getattr(outcome, "copied_from", None))
