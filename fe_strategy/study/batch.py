@@ -293,20 +293,26 @@ def _side_by_side(loaded, outs, same_cases, backend, force, workers, problem_fac
     """(run, its wall time) of each study in order, all of them solved at once, one thread each, on the
     shared pool: the first study's jobs go first (``JOB_PRIORITY``), the later ones take the workers it
     leaves idle (a chain alone, a polish, the tail of its sweep), so no core waits for a study to end.  A
-    study that has a case of an earlier study waits for that study and copies its solution.
+    chain with a case of an earlier study waits for that study and copies its solution; the study's other
+    chains do not wait.
 
     Every study's chains, warm starts and re-solves are the same as one after another (they depend on its
     cases and its copies alone), so are its results.  Ctrl-C (the main thread) stops the pool's runs and
     every thread."""
     futures = []
 
+    def copy_of(cid: str, j: int, other: str):
+        """Waits for study j and returns its solution of ``other`` (None if it has none)."""
+        def wait():
+            return _copies({cid: (j, other)}, loaded, {j: futures[j].result()[0]}).get(cid)
+        return wait
+
     def solve(k: int, study: ResolvedStudy, out: Path):
         JOB_PRIORITY.set(k)
         t0 = time.perf_counter()
-        done = {j: futures[j].result()[0] for j in sorted({j for j, _ in same_cases[k].values()})}
+        copies = {cid: copy_of(cid, j, other) for cid, (j, other) in same_cases[k].items()}
         run = run_study(study, out, force=force, workers=workers, problem_factory=problem_factory,
-                        reporter=_StudyReporter(reporter, study), backend=backend,
-                        copies=_copies(same_cases[k], loaded, done))
+                        reporter=_StudyReporter(reporter, study), backend=backend, copies=copies)
         return run, time.perf_counter() - t0
 
     pool = ThreadPoolExecutor(max_workers=len(loaded), thread_name_prefix="fe-strategy-study")

@@ -31,7 +31,10 @@ Tests inject a fake problem through ``problem_factory`` (or by setting ``PROBLEM
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import functools
+import queue
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,7 +60,7 @@ from fe_strategy.study.chains import (
     watch_ctrl_c,
 )
 from fe_strategy.study.inclusion import violations
-from fe_strategy.study.parallel import Backend, SerialBackend, WorkerLost, make_backend
+from fe_strategy.study.parallel import POLL_S, Backend, SerialBackend, WorkerLost, make_backend
 from fe_strategy.study.spec import ResolvedStudy, load_study, resolve_study
 from fe_strategy.study.warm_start import realised_fields
 
@@ -128,16 +131,17 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
               workers: int = 1, mesh_intervals: int | None = None, problem_factory: Callable[..., Any] | None = None,
               reporter: Reporter | None = None, backend: Backend | None = None, chain_cases: int | None = None,
               polish: bool = True, inclusion: bool = True,
-              copies: dict[str, tuple[str, Any]] | None = None) -> StudyRun:
+              copies: dict[str, tuple[str, Any] | Callable[[], tuple[str, Any] | None]] | None = None) -> StudyRun:
     """Solve every case of a study that is not already in ``out``; returns what is stored afterwards.
 
     ``workers``: chains solved at once (the chains themselves never depend on it); ``chain_cases``:
     cases per chain (default CHAIN_CASES); ``polish``: re-solve at the chain boundaries; ``inclusion``:
     re-solve every case slower than a case of tighter limits from it (``fe_strategy.study.inclusion``);
     ``copies``: case id -> ("study/case", solution) for cases of this study already solved in this run
-    elsewhere (a batch's earlier study, the same spec hash): each is taken as the case's result in its
-    place in the chain instead of solving it, so the chains and their starts are those of a study that
-    solves it (``CaseTask.preset``)."""
+    elsewhere (a batch's earlier study, the same spec hash), or a function that waits for and returns that
+    (or None: then the case is solved here): each is taken as the case's result in its place in the chain
+    instead of solving it, so the chains and their starts are those of a study that solves it
+    (``CaseTask.preset``); a chain whose copy is still to come starts once it has come."""
     if not isinstance(study, ResolvedStudy):
         path = Path(study)
         study = resolve_study(load_study(path), path, mesh_intervals)
@@ -159,8 +163,13 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
         problems.setdefault(ph, ProblemSpec(study.track, case.car, study.mesh, case.phases))
         tasks[case.case_id] = CaseTask(case.case_id, case.index, dict(case.fields), case.conditions, ph)
 
+    pending_copies = {}      # case id -> the function that gives its copy once its source is solved
     for cid, copy in (copies or {}).items():
-        if cid in tasks and copy[1].stats.ok:
+        if cid not in tasks:
+            continue
+        if callable(copy):
+            pending_copies[cid] = copy
+        elif copy[1].stats.ok:
             tasks[cid].preset = copy
     stored = {s.case_id: s for s in results.read_summaries(out)} if out.exists() else {}
     todo, reused = [], []
@@ -205,7 +214,12 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
                 if backend is None:
                     backend = owned = SerialBackend() if len(jobs) == 1 or workers == 1 else \
                         make_backend(min(workers, len(jobs)))
-                outcomes, run_order = _collect(backend, jobs, store, reporter)
+                # A chain with a copy still to come waits for it; the others start now.
+                deferred = {k: [tasks[t.case_id] for t in job.tasks if t.case_id in pending_copies]
+                            for k, job in enumerate(jobs)}
+                deferred = {k: functools.partial(_take_copies, found, pending_copies)
+                            for k, found in deferred.items() if found}
+                outcomes, run_order = _collect(backend, jobs, store, reporter, deferred)
                 order: list[list[str]] = [[] for _ in chains]
                 for (c, _), ids in zip(runs, run_order, strict=True):
                     order[c].extend(ids)
@@ -242,10 +256,72 @@ def problems_of(job: ChainJob | PolishJob) -> set:
     return {(job.factory, ph) for ph in job.problems}
 
 
-def _collect(backend: Backend, jobs: list[ChainJob], store: _Store,
-             reporter: Reporter) -> tuple[dict[str, CaseOutcome], list[list[str]]]:
+def _take_copies(found: list[CaseTask], pending: dict[str, Callable]) -> None:
+    """Wait for each copy of ``found`` and set it as its task's preset (none when its source has none: then
+    the case is solved here)."""
+    for task in found:
+        copy = pending[task.case_id]()
+        if copy is not None and copy[1].stats.ok:
+            task.preset = copy
+
+
+def _runs(backend: Backend, jobs: list, chain_fn, deferred: dict[int, Callable]) -> Iterator[tuple[int, Any]]:
+    """(job index, event) of every job: those without a ``deferred`` function at once, each other one once its
+    function has returned (it waits for what the job needs), on the same backend, all at the same time."""
+    if deferred and not getattr(backend, "concurrent_runs", False):
+        for ready in deferred.values():     # a backend that runs one thing at a time: wait for all first
+            ready()
+        deferred = {}
+    if not deferred:
+        yield from backend.run(jobs, chain_fn, affinity=problems_of)
+        return
+    now = [k for k in range(len(jobs)) if k not in deferred]
+    merged: queue.Queue = queue.Queue()
+    stop = threading.Event()
+
+    def feed(indices: list[int], ready) -> None:
+        try:
+            if ready is not None:
+                ready()
+            run = backend.run([jobs[k] for k in indices], chain_fn, affinity=problems_of)
+            try:
+                for i, event in run:
+                    if stop.is_set():       # the reader has stopped: so does this run (and its workers)
+                        break
+                    merged.put((indices[i], event))
+            finally:
+                run.close()
+        except BaseException as exc:    # handed to the reader, which raises it
+            merged.put(exc)
+        finally:
+            merged.put(None)
+
+    feeders = [threading.Thread(target=feed, args=(now, None), daemon=True)] if now else []
+    feeders += [threading.Thread(target=feed, args=([k], ready), daemon=True) for k, ready in deferred.items()]
+    for thread in feeders:
+        thread.start()
+    running = len(feeders)
+    try:
+        while running:
+            try:
+                item = merged.get(timeout=POLL_S)      # a timeout, so Ctrl-C reaches the main thread
+            except queue.Empty:
+                continue
+            if item is None:
+                running -= 1
+            elif isinstance(item, BaseException):
+                raise item
+            else:
+                yield item
+    finally:
+        stop.set()
+
+
+def _collect(backend: Backend, jobs: list[ChainJob], store: _Store, reporter: Reporter,
+             deferred: dict[int, Callable] | None = None) -> tuple[dict[str, CaseOutcome], list[list[str]]]:
     """Run the chains on the backend and store every case as it finishes; returns the outcomes and, per
-    chain, the ids in the order they finished."""
+    chain, the ids in the order they finished.  ``deferred``: job index -> a function to wait for before that
+    job starts (the copies it takes from another study)."""
     outcomes: dict[str, CaseOutcome] = {}
     order: list[list[str]] = [[] for _ in jobs]
 
@@ -255,7 +331,7 @@ def _collect(backend: Backend, jobs: list[ChainJob], store: _Store,
         order[job_index].append(outcome.case_id)
         reporter.case_finished(results.read_summary(store.out, outcome.case_id))
 
-    events = backend.run(jobs, run_chain, affinity=problems_of)
+    events = _runs(backend, jobs, run_chain, deferred or {})
     try:
         for job_index, event in events:
             if isinstance(event, WorkerLost):
