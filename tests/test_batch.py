@@ -199,6 +199,7 @@ def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_p
                       ("sec4.4_gen2_gen3", "table7_gen2"): "sec4.3.1_soc_cases/soc1_tb35"}
     for study in batch.studies:
         assert study.wall_s > 0 and len(study.solved) + len(study.run.copied) == len(study.study.cases)
+    assert "| 4.2 | sec4.2_energy_sweep | 13 | 12 | 0 | 1 |" in batch.report_path.read_text()
 
 
 def test_a_failed_case_is_flagged_in_the_report_and_exits_1(paper_copy, tmp_path, scaled, cli):

@@ -76,7 +76,8 @@ def _header(batch, fit_errors: list[tuple[str, str]], commit: str) -> list[str]:
             f"- mesh: {mesh_line}: {', '.join(mesh_detail) or '-'} (intervals x degree)",
             f"- workers: {batch.workers}",
             f"- wall time of the batch (solves and fits): {batch.wall_s:.1f} s ({batch.wall_s / 60:.1f} min); "
-            "reused cases cost nothing here, their stored solve times are listed per section",
+            "reused and copied cases cost nothing here, their stored solve times are listed per section (with "
+            "--workers the sections run side by side: a section's wall time counts from the batch's start)",
             f"- cases that are not results: {len(failed)}" + (" (listed per section; the batch exits 1)" if failed
                                                               else "")]
     for name, err in fit_errors:
@@ -94,8 +95,9 @@ def _section(sec) -> list[str]:
         return out + [f"Not run: study `{sec.study_name}` is not in this batch.", ""]
     out += [f"Study `{sec.study_name}` ({sec.n_cases} cases, results `{sec.results_file}`): "
             f"{_cell(sec.description)}", "",
-            f"Wall time {sec.wall_s:.1f} s: {sec.solved} solved now, {sec.reused} reused; stored solve time "
-            f"{sec.solver_time_s:.1f} s.", ""]
+            f"Wall time {sec.wall_s:.1f} s: {sec.solved} solved now, {sec.reused} reused"
+            + (f", {sec.copied} the same case as an earlier section's (solved there, copied)" if sec.copied else "")
+            + f"; stored solve time {sec.solver_time_s:.1f} s.", ""]
     if sec.failed:
         out += ["**Cases that are not results:**", ""]
         out += [f"- `{cid}`: **{status}**: {_cell(msg)}" for cid, status, msg in sec.failed]
@@ -122,14 +124,15 @@ def _section(sec) -> list[str]:
 def render(batch, fit_errors: list[tuple[str, str]], sections, commit: str) -> str:
     """The report of ``batch`` (a BatchRun) and its ``sections`` (SectionReport) as markdown."""
     out = _header(batch, fit_errors, commit)
-    out += ["## Wall time per section", "", "| section | study | cases | solved now | reused | wall time [s] | "
-            "stored solve time [s] | not results |", "| :-- | :-- | --: | --: | --: | --: | --: | --: |"]
+    out += ["## Wall time per section", "", "| section | study | cases | solved now | reused | copied | "
+            "wall time [s] | stored solve time [s] | not results |",
+            "| :-- | :-- | --: | --: | --: | --: | --: | --: | --: |"]
     for sec in sections:
         if sec.ran:
-            out.append(f"| {sec.key} | {sec.study_name} | {sec.n_cases} | {sec.solved} | {sec.reused} | "
+            out.append(f"| {sec.key} | {sec.study_name} | {sec.n_cases} | {sec.solved} | {sec.reused} | {sec.copied} | "
                        f"{sec.wall_s:.1f} | {sec.solver_time_s:.1f} | {len(sec.failed)} |")
         else:
-            out.append(f"| {sec.key} | {sec.study_name} | - | - | - | - | - | not run |")
+            out.append(f"| {sec.key} | {sec.study_name} | - | - | - | - | - | - | not run |")
     out.append("")
     known = set(SECTION_STUDIES.values())
     others = [r for r in batch.studies if r.name not in known]

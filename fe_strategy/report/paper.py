@@ -44,6 +44,7 @@ class SectionReport:
     n_cases: int = 0
     solved: int = 0
     reused: int = 0
+    copied: int = 0                 # the same case as an earlier section's, solved there (batch copies)
     failed: list[tuple[str, str, str]] = field(default_factory=list)   # (case id, status, message)
     fit_error: str | None = None
     rows: list[Row] = field(default_factory=list)
@@ -95,6 +96,7 @@ def build_sections(batch, fits: dict | None = None,
             sec.results_file = str(r.out)
             sec.wall_s, sec.solver_time_s = r.wall_s, r.solver_time_s
             sec.n_cases, sec.solved, sec.reused = len(r.summaries), len(r.solved), len(r.reused)
+            sec.copied = len(r.run.copied) if r.run is not None else 0
             sec.failed = [(s.case_id, s.status, s.message) for s in r.failed]
             sec.fit_error = fits[name].error if name in fits else None
         sec.rows, sec.findings = BUILDERS_BY_SECTION[key](ctx)
