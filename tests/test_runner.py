@@ -437,3 +437,41 @@ def test_real_coarse_solve(cli, write_study, tmp_path):
     assert sol.lap_time_s == pytest.approx(row["lap_time_s"])
     print(f"real solve: {elapsed:.1f} s wall, {row['solve_time_s']:.1f} s in solve, {row['iterations']} iterations, "
           f"lap {row['lap_time_s']:.3f} s")
+
+
+def test_a_chain_waiting_for_a_copy_runs_beside_the_others_at_its_studys_priority():
+    """runner._runs: the jobs without a wait start at once, a deferred job once its wait returns, all on one
+    backend at the same time, each submitted at the priority of the study's thread (a batch's order of the
+    studies), whichever thread submits it."""
+    import threading as th
+
+    from fe_strategy.study import runner as runner_module
+    from fe_strategy.study.parallel import JOB_PRIORITY
+
+    class Recording(SerialBackend):
+        concurrent_runs = True
+
+        def __init__(self):
+            self.runs = []
+
+        def run(self, jobs, chain_fn, affinity=None):
+            self.runs.append((list(jobs), JOB_PRIORITY.get(), th.current_thread().name))
+            yield from super().run(jobs, chain_fn, affinity)
+
+    released = th.Event()
+    backend = Recording()
+    got = []
+
+    def study():
+        JOB_PRIORITY.set(3)
+        events = runner_module._runs(backend, [["a"], ["b"], ["c"]], lambda job: iter(job), {1: released.wait})
+        for index, event in events:
+            got.append((index, event))
+            if event == "a" or event == "c":
+                released.set()      # the deferred job may go once the others have started
+
+    thread = th.Thread(target=study)
+    thread.start()
+    thread.join(timeout=60)
+    assert sorted(got) == [(0, "a"), (1, "b"), (2, "c")]
+    assert sorted((jobs, priority) for jobs, priority, _ in backend.runs) == [([["a"], ["c"]], 3), ([["b"]], 3)]

@@ -31,6 +31,7 @@ Tests inject a fake problem through ``problem_factory`` (or by setting ``PROBLEM
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import queue
 import threading
@@ -296,8 +297,10 @@ def _runs(backend: Backend, jobs: list, chain_fn, deferred: dict[int, Callable])
         finally:
             merged.put(None)
 
-    feeders = [threading.Thread(target=feed, args=(now, None), daemon=True)] if now else []
-    feeders += [threading.Thread(target=feed, args=([k], ready), daemon=True) for k, ready in deferred.items()]
+    # Each feeder in a copy of this thread's context: its jobs keep this study's JOB_PRIORITY.
+    parts = ([(now, None)] if now else []) + [([k], ready) for k, ready in deferred.items()]
+    feeders = [threading.Thread(target=contextvars.copy_context().run, args=(feed, *part), daemon=True)
+               for part in parts]
     for thread in feeders:
         thread.start()
     running = len(feeders)
