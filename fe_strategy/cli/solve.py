@@ -78,8 +78,9 @@ def summary_table(summaries, title: str, sources: dict[str, str] | None = None) 
         elif s.guess_spread_s is not None:
             refined = ", ".join(st["line"] for st in s.starts if st.get("refined"))
             note = (note + "; " if note else "") + f"guess-lap spread {s.guess_spread_s:.3f} s, {refined} refined"
+        start = f"copy of {s.copied_from}" if getattr(s, "copied_from", "") else (s.warm_start_from or "cold")
         table.add_row(escape(s.case_id), status, *figures, _fmt(s.solve_time_s, ".1f"), str(s.iterations),
-                      escape(s.warm_start_from or "cold"), escape(note))
+                      escape(start), escape(note))
     return table
 
 
