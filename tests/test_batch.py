@@ -200,6 +200,9 @@ def test_batch_report_has_every_section_and_the_papers_numbers(paper_copy, tmp_p
     for study in batch.studies:
         assert study.wall_s > 0 and len(study.solved) + len(study.run.copied) == len(study.study.cases)
     assert "| 4.2 | sec4.2_energy_sweep | 13 | 12 | 0 | 1 |" in batch.report_path.read_text()
+    # A copy's solve time is counted once, in the section that solved it.
+    sweep = next(r for r in batch.studies if r.name == "sec4.2_energy_sweep")
+    assert sweep.solver_time_s == pytest.approx(sum(s.solve_time_s for s in sweep.summaries if s.case_id != "enone"))
 
 
 def test_a_failed_case_is_flagged_in_the_report_and_exits_1(paper_copy, tmp_path, scaled, cli):

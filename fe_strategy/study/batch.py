@@ -69,9 +69,12 @@ class StudyResult:
 
     @property
     def solver_time_s(self) -> float:
-        """Sum of the stored solve times of this study's cases (the cost of the results, reused or not)."""
+        """Sum of the stored solve times of this study's cases (the cost of the results, reused or not); a
+        case copied from an earlier study is counted there, not here."""
         total = 0.0
         for s in self.summaries:
+            if s.copied_from:
+                continue
             t = s.solve_time_s
             if t is not None and t == t:
                 total += float(t)
