@@ -48,7 +48,7 @@ def _fmt(value, spec: str) -> str:
 def case_line(summary, indent: str = "") -> str:
     """One rich-markup line for a finished case: status, lap, energy, iterations, time, warm start."""
     start = f"warm from {summary.warm_start_from}" if summary.warm_start_from else "cold"
-    if getattr(summary, "copied_from", ""):
+    if summary.copied_from:
         start = f"the same case as {summary.copied_from}, solved there"
     if summary.ok:
         return (f"{indent}[green]{escape(summary.case_id)}[/green] {summary.status}: lap {summary.lap_time_s:.3f} s, "
@@ -78,7 +78,7 @@ def summary_table(summaries, title: str, sources: dict[str, str] | None = None) 
         elif s.guess_spread_s is not None:
             refined = ", ".join(st["line"] for st in s.starts if st.get("refined"))
             note = (note + "; " if note else "") + f"guess-lap spread {s.guess_spread_s:.3f} s, {refined} refined"
-        start = f"copy of {s.copied_from}" if getattr(s, "copied_from", "") else (s.warm_start_from or "cold")
+        start = f"copy of {s.copied_from}" if s.copied_from else (s.warm_start_from or "cold")
         table.add_row(escape(s.case_id), status, *figures, _fmt(s.solve_time_s, ".1f"), str(s.iterations),
                       escape(start), escape(note))
     return table

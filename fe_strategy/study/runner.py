@@ -240,7 +240,8 @@ def run_study(study: ResolvedStudy | str | Path, out: str | Path | None = None, 
         reporter.end()
     summaries = results.read_summaries(out, [c.case_id for c in study.cases])
     solutions = {cid: solution for cid, (_, solution) in best.items() if solution is not None}
-    copied = [cid for cid in solved if outcomes[cid].copied_from]
+    # Copied in this run and stored as such (a faster polish re-solve may have replaced a copy).
+    copied = [s.case_id for s in summaries if s.copied_from and s.case_id in solved]
     return StudyRun(out, study, summaries, [c for c in solved if c not in copied], reused, other, polished,
                     included, copied, solutions)
 
@@ -431,4 +432,4 @@ class _Store:
                            problem_hash=task.problem_hash, solution=outcome.solution, status=outcome.status,
                            message=outcome.message, index=task.index, warm_start_from=outcome.warm_start_from,
                            study_name=self.study.name, resolves=self.resolves.get(cid, []),
-                           copied_from=getattr(outcome, "copied_from", None))
+                           copied_from=outcome.copied_from)
